@@ -382,17 +382,23 @@ def _cmd_coil_centre(args: argparse.Namespace) -> int:
 def _cmd_check(args: argparse.Namespace) -> int:
     rec, rig = _open_recording(args)
     dets = collect_detections(rec, rig, max_frames=args.max_frames)
-    checks = check_extrinsics(rig, dets)
-    for c in checks:
+    check = check_extrinsics(rig, dets)
+    for c in check.cameras:
         print(c.line())
-    moved = [c.name for c in checks if c.moved]
-    print(
-        f"cameras moved since calibration: {', '.join(moved)}; recalibrate with "
-        "`navapp calibrate extrinsics`"
-        if moved
-        else "no camera has moved since calibration"
-    )
-    return 1 if moved else 0
+    moved = check.moved
+    if not moved:
+        print("no camera has moved since calibration")
+        return 0
+    print(f"cameras moved since calibration: {', '.join(moved)}")
+    if args.out:
+        updated = _with_record(
+            check.updated_rig, "extrinsics", calibration_record(check.estimate, args.recording)
+        )
+        save_rig(updated, args.out)
+        print(f"wrote {args.out}: {', '.join(moved)} re-estimated, the other cameras kept")
+    else:
+        print("recalibrate: add --out rig.json to re-estimate the moved cameras only")
+    return 1
 
 
 # ---------------------------------------------------------------- parsers
@@ -523,6 +529,9 @@ def add_calibrate_parser(subparsers: argparse._SubParsersAction) -> argparse._Su
     cc.set_defaults(func=_guarded(_cmd_coil_centre))
 
     ch = recording_parser("check", "has a camera moved since calibration? (exit 1 if so)")
+    ch.add_argument(
+        "--out", help="write the rig with the moved cameras re-estimated (the others kept)"
+    )
     ch.set_defaults(func=_guarded(_cmd_check))
     return csub
 

@@ -24,7 +24,7 @@ from navapp.calibration.layout import (
 )
 from navapp.cameras.recording import Recording, RecordingWriter
 from navapp.config import BodySpec, Rig, load_rig, save_rig
-from navapp.geometry import inv_T, make_T, so3_exp, transform_points
+from navapp.geometry import inv_T, make_T, rotation_angle_rad, so3_exp, transform_points
 from navapp.tracking.tracker import Tracker
 from tests.test_extrinsics import body_poses, make_rig, relative_errors, synthesize
 
@@ -108,13 +108,22 @@ def test_undetected_tag_and_wrong_reference_are_named(scene):
 def test_check_flags_the_camera_that_moved(scene):
     rig, truth, dets = scene
     posed = rig.with_camera_poses(truth)
-    assert not any(c.moved for c in check_extrinsics(posed, dets))
+    assert not check_extrinsics(posed, dets).moved
     bumped = dict(truth)
     bumped["cam2"] = truth["cam2"] @ make_T(so3_exp(np.radians([0.4, 0.0, 0.3])), [0.003, 0, 0])
-    checks = {c.name: c for c in check_extrinsics(rig.with_camera_poses(bumped), dets)}
-    assert checks["cam2"].moved and not checks["cam0"].moved and not checks["cam1"].moved
+    check = check_extrinsics(rig.with_camera_poses(bumped), dets)
+    checks = {c.name: c for c in check.cameras}
+    assert check.moved == ["cam2"]
     assert checks["cam2"].shift_mm > 2.0 and checks["cam2"].residual_rig_px > 0.5
+    assert checks["cam2"].sigma_mm < 1.0  # the move is many sigmas, not noise
     assert "MOVED" in checks["cam2"].line() and "ok" in checks["cam0"].line()
+    # The updated rig re-estimates cam2 in the rig's own world and keeps the others.
+    fixed = check.updated_rig
+    for name in ("cam0", "cam1"):
+        assert np.array_equal(fixed.camera(name).T_world_cam, bumped[name])
+    D = inv_T(truth["cam2"]) @ fixed.camera("cam2").T_world_cam
+    assert 1000 * np.linalg.norm(D[:3, 3]) < 1.0
+    assert np.degrees(rotation_angle_rad(D[:3, :3])) < 0.1
 
 
 def test_coil_centre_from_pivot_moves_the_origin():
@@ -224,3 +233,32 @@ def test_learned_layout_and_cameras_track_as_well_as_the_known_ones(rendered, tm
         back.bodies["head"].tags[3].T_body_tag, res.rig.bodies["head"].tags[3].T_body_tag
     )
     assert np.allclose(inv_T(back.cameras[0].T_world_cam), np.eye(4))
+
+
+def test_check_command_reestimates_only_the_moved_camera(rendered, tmp_path, capsys):
+    """`calibrate check --out`: the bumped camera is found and re-placed in the rig's own
+    world; the cameras that stayed keep their poses, so registrations stay valid."""
+    from navapp.cli import main
+
+    rec, true_rig, _ = rendered
+    truth = {c.name: c.T_world_cam for c in true_rig.cameras}
+    bump = make_T(so3_exp(np.radians([0.0, 0.8, 0.0])), [0.012, 0.0, 0.0])
+    bumped = true_rig.with_camera_poses({"cam1": truth["cam1"] @ bump})
+    save_rig(bumped, tmp_path / "bumped.json")
+    args = ["calibrate", "check", str(rec.path), "--rig", str(tmp_path / "bumped.json")]
+    rc = main([*args, "--max-frames", "40", "--out", str(tmp_path / "fixed.json")])
+    out = capsys.readouterr().out
+    print(out)
+    assert rc == 1
+    assert "cameras moved since calibration: cam1\n" in out
+    fixed = load_rig(tmp_path / "fixed.json")
+    for name in ("cam0", "cam2"):  # kept, up to the JSON's decimals
+        assert np.allclose(fixed.camera(name).T_world_cam, truth[name], atol=1e-9)
+    D = inv_T(truth["cam1"]) @ fixed.camera("cam1").T_world_cam
+    err_mm, err_deg = 1000 * np.linalg.norm(D[:3, 3]), np.degrees(rotation_angle_rad(D[:3, :3]))
+    print(f"re-estimated cam1: {err_mm:.2f} mm, {err_deg:.3f} deg from the truth")
+    assert err_mm < 1.0 and err_deg < 0.1
+    assert fixed.extra["calibration"]["extrinsics"]["rms_px"] < 0.2
+    # The fixed rig passes the check.
+    rc = main(["calibrate", "check", str(rec.path), "--rig", str(tmp_path / "fixed.json")])
+    assert rc == 0, capsys.readouterr().out

@@ -65,6 +65,9 @@ SEED_TAGS = 2  # per body and camera, the largest tags whose IPPE poses seed its
 ROT_INLIER_MIN_RAD = np.radians(2.0)  # relative-pose samples closer than this are inliers
 TRANS_INLIER_MIN_M = 0.01
 HIGH_RESIDUAL_PX = 1.0  # a BA residual above this is reported: a model error, not noise
+# Corners carry a bias common to a camera's views (measured: ~0.05 px in the simulated
+# far camera, at half and full resolution alike), which more frames do not average out.
+CORNER_BIAS_PX = 0.05
 FEW_VIEWS = 20  # tag views below which a camera's pose is reported as poorly constrained
 _LM_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 1e-10)
 
@@ -92,6 +95,8 @@ class ExtrinsicsResult:
     initial_rms_px: float  # the same before BA (chained pairwise estimates)
     frames_used: tuple[int, ...]  # frames with a body seen by two cameras
     n_observations: dict[str, int]  # per camera: tag views (4 corners each) in the BA
+    sigma_mm: dict[str, float]  # per camera: 1-sigma 3D position uncertainty (cam0: 0)
+    sigma_deg: dict[str, float]  # per camera: 1-sigma rotation uncertainty (norm of 3 axes)
     n_rejected: int  # tag views dropped as outliers
     tree: tuple[tuple[str, str], ...]  # (parent, child) camera links used to initialise
     timings_s: dict[str, float]
@@ -118,7 +123,8 @@ class ExtrinsicsResult:
             out.append(
                 f"  {c.name}: {self.n_observations[c.name]} tag views, "
                 f"{self.residual_px[c.name]:.3f} px RMS; position "
-                f"[{t_mm[0]:.1f}, {t_mm[1]:.1f}, {t_mm[2]:.1f}] mm, rotation {angle:.2f} deg"
+                f"[{t_mm[0]:.1f}, {t_mm[1]:.1f}, {t_mm[2]:.1f}] mm ± {self.sigma_mm[c.name]:.2f}, "
+                f"rotation {angle:.2f} ± {self.sigma_deg[c.name]:.3f} deg"
             )
         out.append("  time: " + ", ".join(f"{k} {v:.2f} s" for k, v in self.timings_s.items()))
         return out
@@ -419,6 +425,61 @@ class _BundleProblem:
         )
         return sol.x
 
+    def camera_covariance(
+        self, x: np.ndarray, step: float = 1e-6, corner_bias_px: float = CORNER_BIAS_PX
+    ) -> np.ndarray:
+        """(C, 6, 6) covariance of each camera's ``[w, v]`` perturbation at ``x`` (cam0
+        fixed: zeros), the bodies' poses marginalised out (Schur complement).
+
+        Why: a camera that sees one small tag far away is placed to centimetres only,
+        and the moved-camera check must not mistake that for a move. The Jacobian comes
+        from ``7 + 6 (C - 1)`` residual evaluations: the six columns of every body pose are
+        perturbed together, since each view depends on one pose only; the corner noise
+        is the residual variance (inliers of the robust fit, 6 dof per pose removed).
+        A corner bias common to a camera's views (``corner_bias_px``) does not average
+        out over its ``n`` views: it scales that camera's covariance by
+        ``1 + n bias^2 / noise^2``.
+        """
+        C, o = len(self.cams), self.obs
+        cov = np.zeros((C, 6, 6))
+        if not self.nc:
+            return cov
+        r0 = self.residuals(x).reshape(len(o.cam), 8)
+        m = len(o.cam)
+        J_pose = np.empty((m, 8, 6))
+        for k in range(6):
+            dx = x.copy()
+            dx[self.nc + k : self.nc + self.np_ : 6] += step
+            J_pose[:, :, k] = (self.residuals(dx).reshape(m, 8) - r0) / step
+        J_cam = np.zeros((m, 8, 6))
+        for i in range(self.nc):
+            dx = x.copy()
+            dx[i] += step
+            rows = o.cam == 1 + i // 6
+            J_cam[rows, :, i % 6] = (self.residuals(dx).reshape(m, 8)[rows] - r0[rows]) / step
+        e = np.linalg.norm(r0.reshape(m, 4, 2), axis=-1)
+        inl = e <= 3.0 * max(float(np.median(e)), 1e-9)
+        dof = max(2 * int(np.sum(inl)) - self.np_ - self.nc, 1)
+        sigma2 = float(np.sum(e[inl] ** 2)) / dof
+        P, nc = len(self.T_wb0), self.nc
+        Jc = np.zeros((m, 8, nc))  # each view's rows against all free camera parameters
+        for c in range(1, C):
+            rows = o.cam == c
+            Jc[rows, :, 6 * (c - 1) : 6 * c] = J_cam[rows]
+        H_cc = np.einsum("mri,mrj->ij", Jc, Jc)
+        H_pp = np.zeros((P, 6, 6))
+        np.add.at(H_pp, o.pose, np.einsum("mri,mrj->mij", J_pose, J_pose))
+        H_cp = np.zeros((P, nc, 6))
+        np.add.at(H_cp, o.pose, np.einsum("mri,mrj->mij", Jc, J_pose))
+        H_pp_inv = np.linalg.pinv(H_pp)
+        S = H_cc - np.einsum("pij,pjk,plk->il", H_cp, H_pp_inv, H_cp)
+        full = sigma2 * np.linalg.pinv(S)
+        for c in range(1, C):
+            n_views = int(np.sum(o.cam == c))
+            inflate = 1.0 + n_views * corner_bias_px**2 / max(sigma2, 1e-12)
+            cov[c] = inflate * full[6 * (c - 1) : 6 * c, 6 * (c - 1) : 6 * c]
+        return cov
+
 
 @dataclass
 class _Adjusted:
@@ -432,6 +493,7 @@ class _Adjusted:
     residuals: np.ndarray  # (M, 4, 2)
     initial_rms_px: float
     n_rejected: int
+    camera_cov: np.ndarray  # (C, 6, 6) of each camera's [w, v] (camera frame; cam0 zero)
 
 
 def adjust_bundle(
@@ -443,8 +505,10 @@ def adjust_bundle(
     huber_px: float = HUBER_PX,
     T_body_tag: np.ndarray | None = None,
     fix_cameras: bool = False,
+    covariance: bool = False,
 ) -> _Adjusted:
-    """Bundle adjustment, then rounds that drop the worst unexplained tag view per pose."""
+    """Bundle adjustment, then rounds that drop the worst unexplained tag view per pose;
+    ``covariance``: also the cameras' pose covariance (without learned tags only)."""
     T_bt = np.zeros((0, 4, 4)) if T_body_tag is None else T_body_tag
     first = _BundleProblem(cams, T_world_cam, T_world_body, obs, T_bt, fix_cameras)
     r0 = first.residuals(np.zeros(first.n_params))
@@ -461,7 +525,8 @@ def adjust_bundle(
             break
         n_rejected += int(np.sum(~keep))
         obs, T_world_body, keys = _reindex_poses(obs.take(keep), T_world_body, keys)
-    return _Adjusted(T_world_cam, T_world_body, T_bt, obs, keys, r, initial_rms, n_rejected)
+    cov = prob.camera_covariance(x) if covariance else np.zeros((len(cams), 6, 6))
+    return _Adjusted(T_world_cam, T_world_body, T_bt, obs, keys, r, initial_rms, n_rejected, cov)
 
 
 def _one_blas_thread() -> AbstractContextManager:
@@ -757,7 +822,7 @@ def solve_extrinsics(
     T_wc, tree = _spanning_tree(rig, views)
     T_wb, obs, keys = _build_bundle(rig, views, T_wc, min_cams=min(2, C))
     t2 = time.perf_counter()
-    adj = adjust_bundle(rig.cameras, np.array(T_wc), T_wb, obs, keys, huber_px)
+    adj = adjust_bundle(rig.cameras, np.array(T_wc), T_wb, obs, keys, huber_px, covariance=True)
     T_wc_arr, obs, keys, r = adj.T_world_cam, adj.obs, adj.keys, adj.residuals
     t3 = time.perf_counter()
     T_wc_arr = np.array([_orthonormal(T) for T in T_wc_arr])  # cam0 stays the identity
@@ -767,6 +832,11 @@ def solve_extrinsics(
         for i, n in enumerate(names)
     }
     counts = {n: int(np.sum(obs.cam == i)) for i, n in enumerate(names)}
+    cov = adj.camera_cov
+    sigma_mm = {n: 1000 * float(np.sqrt(np.trace(cov[i, 3:, 3:]))) for i, n in enumerate(names)}
+    sigma_deg = {
+        n: float(np.degrees(np.sqrt(np.trace(cov[i, :3, :3])))) for i, n in enumerate(names)
+    }
     rms = float(np.sqrt(np.mean(e2)))
     if rms > HIGH_RESIDUAL_PX:
         warnings.append(
@@ -786,6 +856,8 @@ def solve_extrinsics(
         initial_rms_px=adj.initial_rms_px,
         frames_used=tuple(sorted({f for f, _ in keys})),
         n_observations=counts,
+        sigma_mm=sigma_mm,
+        sigma_deg=sigma_deg,
         n_rejected=adj.n_rejected,
         tree=tuple((names[a], names[b]) for a, b in tree),
         timings_s={"body_poses": t1 - t0, "init": t2 - t1, "bundle_adjust": t3 - t2},
@@ -802,8 +874,10 @@ def _orthonormal(T: np.ndarray) -> np.ndarray:
 
 MOVED_MM = 2.0  # a camera whose pose differs more than this from the rig's has moved...
 MOVED_DEG = 0.2  # ...or more than this
+MOVED_SIGMAS = 3.0  # ...and than this many standard deviations of its re-estimated pose
 MOVED_RESIDUAL_FACTOR = 3.0  # a residual with the rig's poses this many times
 MOVED_RESIDUAL_FLOOR_PX = 0.3  # ...(and this many px) worse than re-estimated is "elevated"
+SMALL_TAG_PX = 20.0  # median tag side (px) below which a camera's pose may be biased
 
 
 @dataclass(frozen=True)
@@ -818,47 +892,92 @@ class CameraCheck:
     turn_deg: float
     n_views: int
     calibrated_px: float | None  # the residual recorded at calibration, if rig.json has it
+    sigma_mm: float = 0.0  # 1-sigma uncertainty of the re-estimated position
+    sigma_deg: float = 0.0
+    tag_px: float | None = None  # median side of the tags this camera sees (px)
 
     def line(self) -> str:
         verdict = "MOVED" if self.moved else "ok"
         cal = "" if self.calibrated_px is None else f" (at calibration {self.calibrated_px:.3f})"
+        small = (
+            f"; its tags are small ({self.tag_px:.0f} px), so its pose is less certain "
+            "than its figures say"
+            if self.tag_px is not None and self.tag_px < SMALL_TAG_PX
+            else ""
+        )
         return (
             f"{self.name}: {verdict}: residual {self.residual_rig_px:.3f} px with the rig's pose"
             f"{cal}, {self.residual_now_px:.3f} px re-estimated; pose differs by "
-            f"{self.shift_mm:.1f} mm, {self.turn_deg:.2f} deg ({self.n_views} tag views)"
+            f"{self.shift_mm:.1f} ± {self.sigma_mm:.1f} mm, {self.turn_deg:.2f} ± "
+            f"{self.sigma_deg:.2f} deg ({self.n_views} tag views){small}"
         )
 
+    def to_json(self) -> dict:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
-def _anchor_alignment(T_rig: np.ndarray, T_now: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+
+def _anchor_alignment(
+    T_rig: np.ndarray, T_now: np.ndarray, limit_mm: np.ndarray, limit_deg: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per camera (shift m, turn rad) after aligning the new poses to the rig's through the
-    camera that best agrees with the others: the cameras that stayed agree with each other."""
+    camera that best agrees with the others (the cameras that stayed agree with each other),
+    and that alignment ``A`` (rig world from re-estimated world)."""
     best = None
     for a in range(len(T_rig)):
         A = T_rig[a] @ inv_T(T_now[a])
         D = [inv_T(T_rig[k]) @ A @ T_now[k] for k in range(len(T_rig))]
         shift = np.array([np.linalg.norm(d[:3, 3]) for d in D])
         turn = np.array([rotation_angle_rad(d[:3, :3]) for d in D])
-        stayed = (1000 * shift <= MOVED_MM) & (np.degrees(turn) <= MOVED_DEG)
+        stayed = (1000 * shift <= limit_mm) & (np.degrees(turn) <= limit_deg)
         score = (int(np.sum(stayed)), -float(np.sum(shift)))
         if best is None or score > best[0]:
-            best = (score, shift, turn)
+            best = (score, shift, turn, A)
     if best[0][0] < 2 <= len(T_rig):  # no two cameras agree: none can be trusted as anchor
-        return np.maximum(best[1], np.max(best[1])), np.maximum(best[2], np.max(best[2]))
-    return best[1], best[2]
+        shift = np.maximum(best[1], np.max(best[1]))
+        turn = np.maximum(best[2], np.max(best[2]))
+        return shift, turn, T_rig[0] @ inv_T(T_now[0])
+    return best[1], best[2], best[3]
+
+
+def _median_tag_px(detections: Sequence[FrameDetections], name: str) -> float | None:
+    sides = [
+        float(
+            np.mean(np.linalg.norm(np.diff(d.corners_px, axis=0, append=d.corners_px[:1]), axis=1))
+        )
+        for fd in detections
+        for d in fd.cameras.get(name, ())
+    ]
+    return float(np.median(sides)) if sides else None
+
+
+@dataclass(frozen=True)
+class ExtrinsicsCheck:
+    """``check_extrinsics``'s verdicts, and the rig with the moved cameras re-estimated."""
+
+    cameras: list[CameraCheck]
+    estimate: ExtrinsicsResult  # every camera re-estimated (world = the first camera)
+    updated_rig: Rig  # the rig's poses, with each moved camera's replaced (rig's world kept)
+
+    @property
+    def moved(self) -> list[str]:
+        return [c.name for c in self.cameras if c.moved]
 
 
 def check_extrinsics(
     rig: Rig, detections: Sequence[FrameDetections], huber_px: float = HUBER_PX
-) -> list[CameraCheck]:
+) -> ExtrinsicsCheck:
     """Has a camera moved since calibration? One verdict per camera (see ``CameraCheck``).
 
     Two views of the same evidence: the reprojection residual of each camera with the
     rig's poses held fixed (only the bodies' poses adjusted) against the residual with
     the poses re-estimated; and the re-estimated pose itself, aligned to the rig's
     through the cameras that agree, since the world frame of either may be any. A camera
-    is moved when its aligned pose differs beyond ``MOVED_MM`` or ``MOVED_DEG``; if none
-    does but the rig's poses leave a residual well above the re-estimated one, the
-    camera that differs most. With two cameras that disagree, both are flagged.
+    is moved when its aligned pose differs beyond ``MOVED_MM`` or ``MOVED_DEG`` and
+    beyond ``MOVED_SIGMAS`` of its own uncertainty (a camera that sees one small tag is
+    placed to millimetres only); if none does but the rig's poses leave a residual well
+    above the re-estimated one, the camera that differs most. With two cameras that
+    disagree, both are flagged. The updated rig keeps the cameras that stayed, so the
+    world frame (and everything registered in it) does not change.
     """
     if not rig.has_extrinsics:
         raise ExtrinsicsError("the rig has no camera poses to check (calibrate extrinsics first)")
@@ -870,7 +989,11 @@ def check_extrinsics(
     adj = adjust_bundle(rig.cameras, T_rig, T_wb, obs, keys, huber_px, fix_cameras=True)
     e2 = np.sum(adj.residuals**2, axis=-1)
     T_now = np.array([now.rig.camera(n).T_world_cam for n in names])
-    shift, turn = _anchor_alignment(T_rig, T_now)
+    sig_mm = np.array([now.sigma_mm[n] for n in names])
+    sig_deg = np.array([now.sigma_deg[n] for n in names])
+    limit_mm = np.maximum(MOVED_MM, MOVED_SIGMAS * sig_mm)  # sigmas are relative to cam0
+    limit_deg = np.maximum(MOVED_DEG, MOVED_SIGMAS * sig_deg)
+    shift, turn, A = _anchor_alignment(T_rig, T_now, limit_mm, limit_deg)
     recorded = rig.extra.get("calibration", {}).get("extrinsics", {}).get("residual_px", {})
     sel = [adj.obs.cam == i for i in range(len(names))]
     r_rig = [float(np.sqrt(np.mean(e2[m]))) if np.any(m) else float("inf") for m in sel]
@@ -879,8 +1002,8 @@ def check_extrinsics(
         a > max(MOVED_RESIDUAL_FACTOR * b, b + MOVED_RESIDUAL_FLOOR_PX)
         for a, b in zip(r_rig, r_now, strict=True)
     )
-    badness = 1000 * shift / MOVED_MM + np.degrees(turn) / MOVED_DEG
-    moved = (1000 * shift > MOVED_MM) | (np.degrees(turn) > MOVED_DEG)
+    badness = 1000 * shift / limit_mm + np.degrees(turn) / limit_deg
+    moved = (1000 * shift > limit_mm) | (np.degrees(turn) > limit_deg)
     if elevated and not np.any(moved):  # a residual the poses cannot explain: the likeliest
         moved[int(np.argmax(badness))] = True
     out = []
@@ -896,9 +1019,15 @@ def check_extrinsics(
                 float(np.degrees(turn[i])),
                 now.n_observations[n],
                 float(cal) if isinstance(cal, (int, float)) else None,
+                float(sig_mm[i]),
+                float(sig_deg[i]),
+                _median_tag_px(detections, n),
             )
         )
-    return out
+    updated = rig.with_camera_poses(
+        {n: _orthonormal(A @ T_now[i]) for i, n in enumerate(names) if moved[i]}
+    )
+    return ExtrinsicsCheck(out, now, updated)
 
 
 def calibration_record(res: ExtrinsicsResult, source: str) -> dict:
