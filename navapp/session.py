@@ -20,7 +20,8 @@ active}; ``target_renamed`` {id, name}; ``target_deleted`` {id, active}; ``targe
 {id}; ``registration`` {T_head_mri, rms_mm, source, fiducials_head}; ``pulse`` {event};
 ``rig`` {sha256, cameras, files} (the rig in use, copied to ``rig.json`` with its calibration
 files under ``calibrations/``); ``fiducial`` {name, point_head} and ``scalp_point``
-{point_head} (the registration workflow's digitized points, kept before acceptance).
+{point_head} (the registration workflow's digitized points, kept before acceptance);
+``points_cleared`` {} (the operator starts digitizing again; an accepted registration stays).
 ``active`` is the active target after the change, so replay never re-derives app policy.
 
 Exports (targets/pulses as CSV and JSON) follow the columns of Brainsight and Localite
@@ -66,6 +67,7 @@ KINDS = (
     "rig",
     "fiducial",
     "scalp_point",
+    "points_cleared",
 )
 RIG = "rig.json"
 CALIBRATIONS = "calibrations"
@@ -208,6 +210,7 @@ class SessionState:
             self._activate(d.get("id"))
         elif kind == "registration":
             self.registration = Registration.from_json(d)
+            self.fiducials_head.update(self.registration.fiducials_head)
         elif kind == "pulse":
             ev = StimulationEvent.from_json(d["event"])
             self.pulses.append(PulseRecord(int(rec["seq"]), float(rec["t"]), ev))
@@ -219,6 +222,9 @@ class SessionState:
             self.fiducials_head[str(d["name"])] = _point3(d["point_head"])
         elif kind == "scalp_point":
             self.scalp_points_head.append(_point3(d["point_head"]))
+        elif kind == "points_cleared":
+            self.fiducials_head.clear()
+            self.scalp_points_head.clear()
 
     def _target(self, tid: Any) -> Target:
         if tid not in self.targets:
@@ -388,9 +394,15 @@ class Session:
     def scalp_point(self, point_head: np.ndarray) -> None:
         self._append("scalp_point", {"point_head": np.asarray(point_head, float).tolist()})
 
-    def use_rig(self, rig: dict, files: Iterable[str | Path] = ()) -> str | None:
+    def points_cleared(self) -> None:
+        self._append("points_cleared", {})
+
+    def use_rig(
+        self, rig: dict, files: Iterable[str | Path] = (), source: str = "config"
+    ) -> str | None:
         """Keep the rig in use (``rig.json``) and its calibration files (``calibrations/``)
-        in the folder, written atomically, and journal which rig it is. Returns a one-line
+        in the folder, written atomically, and journal which rig it is and where it came
+        from (``config``: given at start; ``calibration``: made in the app). Returns a one-line
         warning when it differs from the rig the session last used (the old ``rig.json`` is
         kept as ``rig.<sha12>.json``); ``None`` otherwise."""
         text = json.dumps(rig, indent=1, sort_keys=True)
@@ -404,10 +416,13 @@ class Session:
         shas = {k: hashlib.sha256(v).hexdigest() for k, v in blobs.items()}
         cams = [str(c.get("name")) for c in rig.get("cameras", []) if isinstance(c, dict)]
         old = self.state.rig
-        if old is not None and old.get("sha256") == sha and old.get("files") == shas:
-            return None
+        old_files = dict((old or {}).get("files") or {})
+        if old is not None and old.get("sha256") == sha and old_files | shas == old_files:
+            return None  # the same rig (started again with the files it was made from)
+        if source == "calibration":  # an intended change: the folder keeps every file
+            shas = old_files | shas
         warning = None
-        if old is not None:
+        if old is not None and source != "calibration":
             diff = [] if old.get("sha256") == sha else [f"rig {old['sha256'][:12]} -> {sha[:12]}"]
             changed = sorted(k for k in {*shas, *(old.get("files") or {})}
                              if shas.get(k) != (old.get("files") or {}).get(k))  # fmt: skip
@@ -420,7 +435,7 @@ class Session:
             atomic_write(self.folder / RIG, text.encode())
             for name, data in blobs.items():
                 atomic_write(self.folder / CALIBRATIONS / name, data)
-        self._append("rig", {"sha256": sha, "cameras": cams, "files": shas})
+        self._append("rig", {"sha256": sha, "cameras": cams, "files": shas, "source": source})
         return warning
 
     # ---- exports ------------------------------------------------------------------------

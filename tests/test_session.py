@@ -443,6 +443,19 @@ def test_digitized_points_survive_a_restart_before_acceptance(tmp_path: Path) ->
         np.testing.assert_array_equal(np.array(r.scalp_points_head), np.array(scalp))
         assert r.to_json()["scalp_points"] == 3
         assert not again.session.state.problems
+        # Clearing starts the digitization again; the accepted registration stays.
+        T_before = again.navigator.T_head_mri.copy()
+        again.clear_points()
+        assert not r.fiducials_head and not r.scalp_points_head and r.candidate is None
+        np.testing.assert_array_equal(again.navigator.T_head_mri, T_before)
     finally:
         again.source.close()
         again.session.close()
+    third = demo_app(image_scale=1 / 4, loop_s=1.0, session_dir=folder)
+    try:  # ...and the clearing was journalled
+        assert not third.registration.fiducials_head
+        assert not third.registration.scalp_points_head
+        np.testing.assert_array_equal(third.navigator.T_head_mri, T_before)
+    finally:
+        third.source.close()
+        third.session.close()

@@ -33,8 +33,10 @@ from navapp.anatomy import Anatomy, AnatomyError, RegistrationError, refine_icp,
 from navapp.calibration.pivot import digitize_point
 from navapp.cameras.frames import FrameSet, now_s
 from navapp.cameras.live_recording import LiveRecorder
-from navapp.config import Rig, rig_to_dict
+from navapp.config import CameraModel, Rig, RigError, load_rig, rig_to_dict
 from navapp.geometry import inv_T
+from navapp.server.calibrate import CalibrationSteps
+from navapp.server.errors import AppError, NotFoundError
 from navapp.server.live import LiveNavigator, NavState, mri_ray
 from navapp.server.mailbox import Broadcast, Mailbox
 from navapp.session import Registration, Session, TargetImportError, read_targets_csv
@@ -57,14 +59,6 @@ class Source(Protocol):
     def status(self) -> dict[str, dict]: ...
 
     def close(self) -> None: ...
-
-
-class AppError(ValueError):
-    """A request the app refuses; the message is shown to the user as it is."""
-
-
-class NotFoundError(AppError):
-    """An unknown target id, camera or client."""
 
 
 @dataclass
@@ -134,7 +128,6 @@ class NavApp:
         self._track_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="navapp-track")
         # Views (warps, JPEG encoding) have their own workers: they can queue, tracking not.
         self.view_pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="navapp-view")
-        self.navigator = LiveNavigator(self.rig, anatomy, T_head_mri, executor=self.pool)
         self.registration = RegistrationFlow(
             source="given" if T_head_mri is not None else "identity"
         )
@@ -153,6 +146,9 @@ class NavApp:
         self.session_dir = Path(session_dir) if session_dir else None
         # The journal of targets, registration and pulses (in memory without a folder).
         self.session = Session(self.session_dir)
+        if self.session_dir is not None:
+            self.rig = self._calibrated_rig() or self.rig
+        self.navigator = LiveNavigator(self.rig, anatomy, T_head_mri, executor=self.pool)
         if self.session_dir is not None:  # the folder keeps the rig and calibrations used
             warning = self.session.use_rig(rig_to_dict(self.rig), rig_files)
             if warning:  # said once on stderr at start (launch) and in the status errors
@@ -162,6 +158,29 @@ class NavApp:
         self.recorder: LiveRecorder | None = None
         self.last_recording: dict | None = None
         self.devices: Any = None  # the browser cameras (server/devices.py), set by the server
+        self.calibration = CalibrationSteps(self)
+
+    def _calibrated_rig(self) -> Rig | None:
+        """The session's own rig when it was last changed by a calibration in the app (a
+        restart keeps that calibration), if it still fits the cameras of the source."""
+        st = self.session.state.rig
+        if st is None or st.get("source") != "calibration":
+            return None
+        path = self.session.folder / "rig.json"
+        try:
+            rig = load_rig(path)
+        except (RigError, OSError) as e:
+            self.session.state.problems.append(f"{path}: calibrated rig not used ({e})")
+            return None
+        same = [(c.name, c.width, c.height) for c in rig.cameras] == [
+            (c.name, c.width, c.height) for c in self.rig.cameras
+        ]
+        if not same or rig.tag_index().keys() != self.rig.tag_index().keys():
+            self.session.state.problems.append(
+                f"{path}: calibrated rig not used (its cameras or tags differ from the source's)"
+            )
+            return None
+        return rig
 
     def _restore(self) -> None:
         """Take up what the session journal holds: a restart continues the session."""
@@ -175,9 +194,8 @@ class NavApp:
             self.navigator.T_head_mri = np.asarray(r.T_head_mri, float)
             self.registration.accepted_rms_mm = r.rms_mm
             self.registration.source = r.source
-            self.registration.fiducials_head = dict(r.fiducials_head)
-        # Points digitized before a crash, accepted or not, are taken up again.
-        self.registration.fiducials_head.update(st.fiducials_head)
+        # Points digitized before a crash, accepted or not (unless cleared), are taken up.
+        self.registration.fiducials_head = dict(st.fiducials_head)
         self.registration.scalp_points_head = list(st.scalp_points_head)
         self.errors.extend(st.problems)
 
@@ -202,6 +220,7 @@ class NavApp:
         self.pool.shutdown(wait=False, cancel_futures=True)
         self._track_pool.shutdown(wait=False, cancel_futures=True)
         self.view_pool.shutdown(wait=False, cancel_futures=True)
+        self.calibration.close()
         self.session.close()
 
     def spawn(self, coro: Any, name: str) -> asyncio.Task:
@@ -220,6 +239,7 @@ class NavApp:
             try:
                 async for fs in self.source.frames():
                     self.frames.put(fs)
+                    self.calibration.offer(fs)  # never blocks: skips while it is busy
                     if self.recorder is not None:
                         self.recorder.offer(fs)  # never blocks: drops (counted) if it lags
             except asyncio.CancelledError:
@@ -249,6 +269,10 @@ class NavApp:
         """Run ``fn`` on the app loop (from viser's threads)."""
         if self.loop is not None and not self.loop.is_closed():
             self.loop.call_soon_threadsafe(fn, *args)
+
+    def changed(self, what: str) -> None:
+        """Tell the listeners (scene, GUI) that ``what`` changed."""
+        self._changed(what)
 
     def _changed(self, what: str) -> None:
         for cb in list(self.listeners):
@@ -409,6 +433,15 @@ class NavApp:
         self._changed("registration")
         return p
 
+    def clear_points(self) -> None:
+        """Start digitizing again: forget the fiducials, scalp points and candidate (an
+        accepted registration stays in use until another is accepted)."""
+        self.session.points_cleared()
+        r = self.registration
+        r.fiducials_head, r.scalp_points_head = {}, []
+        r.candidate = r.candidate_rms_mm = r.candidate_fre_mm = None
+        self._changed("registration")
+
     def compute_registration(self) -> dict:
         r = self.registration
         missing = [k for k in self.anatomy.fiducials_mri if k not in r.fiducials_head]
@@ -447,6 +480,31 @@ class NavApp:
         self.registration.source = source
         self._changed("registration")
 
+    # ---- rig -----------------------------------------------------------------------------
+    def camera_model(self, name: str) -> CameraModel:
+        if name not in self.rig.camera_names:
+            known = ", ".join(self.rig.camera_names)
+            raise NotFoundError(f"unknown camera {name!r} (known: {known})")
+        return self.rig.camera(name)
+
+    def scratch_folder(self) -> Path:
+        """The session folder (one is made in the temp folder if the app runs without)."""
+        if self.session_dir is None:
+            self.session_dir = Path(tempfile.mkdtemp(prefix="navapp-session-"))
+        return self.session_dir
+
+    async def use_rig(self, rig: Rig, files: Iterable[str | Path] = ()) -> None:
+        """Track with ``rig`` from the next frame set on (a calibration was applied): the
+        tracker is swapped between frame sets, and the session keeps the rig and files."""
+        if rig.camera_names != self.rig.camera_names:
+            raise AppError("a new rig must keep the cameras of the running one")
+        await asyncio.get_running_loop().run_in_executor(
+            self._track_pool, self.navigator.use_rig, rig
+        )
+        self.rig = rig  # browser devices use only the bodies, which calibration keeps
+        self.session.use_rig(rig_to_dict(rig), files, source="calibration")
+        self._changed("rig")
+
     # ---- recording ----------------------------------------------------------------------
     def start_recording(self, name: str | None = None) -> dict:
         """Record the live frames to ``<session>/recordings/<name>`` (re-track: navapp track)."""
@@ -455,8 +513,7 @@ class NavApp:
         name = name or time.strftime("rec-%Y%m%d-%H%M%S")
         if not name.replace("-", "").replace("_", "").isalnum() or len(name) > 64:
             raise AppError("recording name: letters, digits, '-' and '_' only")
-        base = self.session_dir or Path(tempfile.mkdtemp(prefix="navapp-session-"))
-        self.session_dir = base
+        base = self.scratch_folder()
         try:
             self.recorder = LiveRecorder(base / "recordings" / name, self.rig)
         except (FileExistsError, OSError) as e:
@@ -510,6 +567,7 @@ class NavApp:
             "pulses": len(self.pulses),
             "recording": self.recording_json(),
             "devices": {} if self.devices is None else self.devices.status(),
+            "calibration": self.calibration.to_json(),
             "latency": self.latency.summary(),
             "errors": list(self.errors)[-10:],
         }

@@ -134,6 +134,16 @@ class LiveNavigator:
     def T_head_mri(self) -> np.ndarray:
         return self.nav.T_head_mri
 
+    def use_rig(self, rig: Rig) -> None:
+        """Track with a recalibrated rig (call between steps, on the tracking thread): a new
+        tracker with the same detector; the coil filter and on-target state carry on."""
+        old = self.tracker
+        self.tracker = Tracker(
+            rig, detector=old.detector, fusion=old.fusion, use_roi=old.use_roi,
+            executor=old.executor, refine=old.refine,
+        )  # fmt: skip
+        self.rig = rig
+
     @T_head_mri.setter
     def T_head_mri(self, T: np.ndarray) -> None:
         self.nav.T_head_mri = np.asarray(T, float)

@@ -26,8 +26,9 @@ import trimesh
 import viser
 from viser import _messages
 
+from navapp.calibration.boards import BoardError, BoardSpec
 from navapp.cameras.frames import now_s
-from navapp.config import CameraModel
+from navapp.config import CameraModel, Rig
 from navapp.geometry import quat_wxyz_from_R
 from navapp.server.app import AppError, NavApp, NotFoundError
 from navapp.server.ar import VirtualCamera, Warper, virtual_camera, viser_camera_pose
@@ -120,7 +121,6 @@ class SceneView:
 
     def __init__(self, app: NavApp, port: int = 0, jpeg_quality: int = 75) -> None:
         self.app = app
-        self.rig = app.rig
         self.server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
         self.port = self.server.get_port()
         self.jpeg_quality = jpeg_quality
@@ -141,6 +141,10 @@ class SceneView:
         self.server.on_client_disconnect(self._on_disconnect)
         self.server.scene.on_click()(self._on_click_event)
         app.listeners.append(self._on_app_change)
+
+    @property
+    def rig(self) -> Rig:
+        return self.app.rig  # a calibration applied in the app replaces it
 
     # ---- static scene ---------------------------------------------------------------
     def _build(self) -> None:
@@ -284,8 +288,142 @@ class SceneView:
             b.on_click(lambda e: self.app.call_soon(self._reg, "compute", None, e.client))
             b = g.add_button("Accept", color="green")
             b.on_click(lambda e: self.app.call_soon(self._reg, "accept", None, e.client))
+            b = g.add_button("Clear digitized points", color="red")
+            b.on_click(lambda e: self.app.call_soon(self._reg, "clear", None, e.client))
+        with tabs.add_tab("Calibration"):
+            self._build_calibration_gui()
         self._refresh_targets_gui()
         self._refresh_registration_gui()
+
+    def _build_calibration_gui(self) -> None:
+        g = self.server.gui
+        g.add_markdown(
+            "**Lens (intrinsics)**: hold a printed board (`navapp print-board`) before one "
+            "camera, at many positions and tilts, until the green cells cover the image."
+        )
+        self.gui_cal = {
+            "camera": g.add_dropdown("Camera", options=tuple(self.rig.camera_names)),
+            "board": g.add_dropdown("Board", options=("chessboard", "charuco")),
+            "cols": g.add_number("Columns", 9, min=2, max=60, step=1),
+            "rows": g.add_number("Rows", 6, min=2, max=60, step=1),
+            "square_mm": g.add_number("Square (mm)", 25.0, min=1.0, max=500.0, step=0.1),
+            "marker_mm": g.add_number("Marker (mm, ChArUco)", 18.0, min=1.0, max=500.0, step=0.1),
+        }
+        for label, action, color in (
+            ("Start capture", "intrinsics/start", None),
+            ("Calibrate", "intrinsics/calibrate", None),
+            ("Apply lens calibration", "intrinsics/apply", "green"),
+            ("Cancel capture", "intrinsics/cancel", None),
+        ):
+            b = g.add_button(label, color=color)
+            b.on_click(lambda e, a=action: self.app.call_soon(self._cal, a, e.client))
+        self.gui_cal_preview = g.add_image(
+            np.zeros((54, 96, 3), np.uint8), label="Coverage", format="jpeg", visible=False
+        )
+        self.gui_cal_intr = g.add_markdown("")
+        g.add_markdown(
+            "**Camera poses (extrinsics)**: move the head and coil in view of every camera; "
+            "the check says which camera moved and re-estimates it, the others keep theirs."
+        )
+        for label, action, color in (
+            ("Check camera poses", "extrinsics/start", None),
+            ("Apply re-estimated poses", "extrinsics/apply", "green"),
+        ):
+            b = g.add_button(label, color=color)
+            b.on_click(lambda e, a=action: self.app.call_soon(self._cal, a, e.client))
+        self.gui_cal_ext = g.add_markdown("")
+
+    def _cal(self, action: str, client: Any) -> None:
+        """A calibration button (app loop): the slow steps run as tasks of the app."""
+        steps = self.app.calibration
+        v = {k: h.value for k, h in self.gui_cal.items()}
+
+        async def run() -> None:
+            try:
+                if action == "intrinsics/start":
+                    spec = BoardSpec(
+                        str(v["board"]), int(v["cols"]), int(v["rows"]),
+                        float(v["square_mm"]) / 1e3,
+                        float(v["marker_mm"]) / 1e3 if v["board"] == "charuco" else None,
+                    )  # fmt: skip
+                    steps.start_intrinsics(str(v["camera"]), spec)
+                elif action == "intrinsics/calibrate":
+                    st = await steps.calibrate_intrinsics()
+                    self._notify(client, "Calibrated", (st.result or [""])[-1])
+                elif action == "intrinsics/apply":
+                    got = await steps.apply_intrinsics()
+                    self._notify(client, "Applied", f"{got['applied']}: saved {got['file']}")
+                elif action == "intrinsics/cancel":
+                    steps.cancel_intrinsics()
+                elif action == "extrinsics/start":
+                    steps.start_extrinsics()
+                    self.app.spawn(self._check_when_collected(client), "camera check")
+                elif action == "extrinsics/apply":
+                    got = await steps.apply_extrinsics()
+                    self._notify(client, "Applied", f"re-estimated: {', '.join(got['applied'])}")
+            except (AppError, BoardError) as e:
+                self._notify(client, "Not done", str(e), error=True)
+
+        self.app.spawn(run(), f"calibration {action}")
+
+    async def _check_when_collected(self, client: Any) -> None:
+        step = self.app.calibration.extrinsics
+        while step is not None and step.collecting:
+            await asyncio.sleep(0.2)
+            if self.app.calibration.extrinsics is not step:
+                return  # cancelled or restarted
+        try:
+            got = await self.app.calibration.check_extrinsics()
+        except AppError as e:
+            self._notify(client, "Camera check failed", str(e), error=True)
+            return
+        moved = got["check"]["moved"]
+        self._notify(
+            client,
+            "Camera check",
+            f"moved: {', '.join(moved)}" if moved else "no camera has moved",
+            error=bool(moved),
+        )
+
+    def _refresh_calibration_gui(self) -> None:
+        cal = self.app.calibration
+        intr, ext = cal.intrinsics, cal.extrinsics
+        if intr is None:
+            self.gui_cal_preview.visible = False
+            self.gui_cal_intr.content = "  \n".join(f"applied: {a}" for a in cal.applied)
+        else:
+            st = intr.status()
+            lines = [
+                f"{st.camera}: {st.board}",
+                f"{st.frames_seen} frames searched, board in {st.frames_with_board}, "
+                f"{st.views_kept} views kept, coverage {100 * st.coverage:.0f} %",
+            ]
+            lines += st.result or []
+            if st.error:
+                lines.append(f"⚠ {st.error}")
+            self.gui_cal_intr.content = "  \n".join(lines)
+            rgb = intr.preview()
+            if rgb is not None:
+                self.gui_cal_preview.image = rgb
+                self.gui_cal_preview.visible = True
+        if ext is None:
+            self.gui_cal_ext.content = ""
+        else:
+            j = ext.to_json()
+            lines = [f"frames collected: {j['frames']} of {j['frames_wanted']}"]
+            if j["check"] is not None:
+                lines += j["check"]["lines"]
+                moved = j["check"]["moved"]
+                lines.append(f"**moved: {', '.join(moved)}**" if moved else "no camera moved")
+            if j["error"]:
+                lines.append(f"⚠ {j['error']}")
+            self.gui_cal_ext.content = "  \n".join(lines)
+
+    def _move_cameras(self) -> None:
+        for cam in self.rig.cameras:
+            h = self.h.get(f"/cameras/{cam.name}")
+            if h is not None:
+                h.wxyz, h.position = _split(cam.T_world_cam)
 
     def _notify(self, client: Any, title: str, body: str, error: bool = False) -> None:
         if client is None:
@@ -338,6 +476,7 @@ class SceneView:
             "scalp": self.app.collect_scalp_point,
             "compute": self.app.compute_registration,
             "accept": self.app.accept_registration,
+            "clear": self.app.clear_points,
         }[action]
         self._guard(client, fn)
 
@@ -349,6 +488,10 @@ class SceneView:
             self._set_mri_frame(self.app.navigator.T_head_mri)
             self._rebuild_targets()
             self._refresh_registration_gui()
+        elif what == "calibration":
+            self._refresh_calibration_gui()
+        elif what == "rig":
+            self._move_cameras()
 
     def _refresh_targets_gui(self) -> None:
         opts = ["(none)"] + [f"{k}: {t.name}" for k, t in self.app.targets.items()]
@@ -459,6 +602,8 @@ class SceneView:
         if now_s() - self._last_gui > GUI_PERIOD_S:
             self._last_gui = now_s()
             self._update_gui(st)
+            if self.app.calibration.intrinsics or self.app.calibration.extrinsics:
+                self._refresh_calibration_gui()
 
     def _update_gui(self, st: NavState) -> None:
         rows = ["| camera | state | tags |", "|---|---|---|"]
