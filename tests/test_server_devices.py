@@ -286,5 +286,4 @@ def test_device_overlay_paints_the_brain_from_the_device_pose(service, devices) 
         f"render {np.median(brain_ms):.1f} ms median, {max(brain_ms):.1f} ms max"
     )
     assert max(centroid_px) < 3.0
-    assert min(iou) > 0.85
-    assert np.median(brain_ms) < 20.0  # ~6-8 ms at 640x480 on an idle core
+    assert min(iou) > 0.85  # speed is for benchmarks/bench_server_latency.py, not a test
