@@ -22,7 +22,7 @@ from navapp.config import RigError
 from navapp.navigation import RegistrationFileError
 from navapp.session import SessionError
 
-PRESETS = ("paper", "static", "hard", "noextrinsics", "registration")
+PRESETS = ("paper", "static", "hard", "noextrinsics", "registration", "coilpivot", "coilhandle")
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:

@@ -359,6 +359,10 @@ def _tracked_poses(path: str, rig: Rig, body: str) -> list:
     return [T for T in poses if T is not None]
 
 
+def _used(used: int, tracked: int) -> str:
+    return f"{tracked} poses" if used == tracked else f"{used} of {tracked} poses"
+
+
 def _cmd_coil_centre(args: argparse.Namespace) -> int:
     rig = load_rig(args.rig)
     if args.body not in rig.bodies:
@@ -371,9 +375,14 @@ def _cmd_coil_centre(args: argparse.Namespace) -> int:
     c = 1000.0 * res.centre_old
     print(
         f"{args.body}: centre at [{c[0]:.1f}, {c[1]:.1f}, {c[2]:.1f}] mm in the old frame "
-        f"({len(poses)} poses, pivot residual {res.rms_mm:.2f} mm); origin moved "
-        f"{res.shift_mm:.1f} mm, axes turned {res.rotation_deg:.2f} deg"
+        f"({_used(res.poses_used, len(poses))}, pivot residual {res.rms_mm:.2f} mm); origin "
+        f"moved {res.shift_mm:.1f} mm, axes turned {res.rotation_deg:.2f} deg"
     )
+    if handle is not None:
+        print(
+            f"{args.body}: handle pivot {_used(res.handle_poses_used, len(handle))}, "
+            f"residual {res.handle_rms_mm:.2f} mm"
+        )
     save_rig(res.rig, args.out)
     print(f"wrote {args.out}")
     return 0

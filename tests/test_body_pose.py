@@ -137,6 +137,27 @@ def test_single_view_ambiguity_settled_by_prior():
     assert swapped > 0  # the case really arose
 
 
+def test_of_two_disagreeing_views_the_self_consistent_one_stays():
+    """A coil tag seen by two cameras, one at 68 deg with a corner read 10 px off (the tag
+    partly hidden). Each single-view fit explains the other badly, the oblique one's
+    worse; the view whose own corners fit a square is the one to keep."""
+    rng = np.random.default_rng(5)
+    body = BodySpec("coil", (TagSpec(4, 0.03, np.eye(4)),))
+    cams, views = {}, []
+    for name, tilt_deg, azimuth_deg, shift in (("a", 45, 0, 0.0), ("b", 68, 150, 8.0)):
+        a, z = np.radians(tilt_deg), np.radians(azimuth_deg)
+        eye = 0.5 * np.array([np.sin(a) * np.cos(z), np.sin(a) * np.sin(z), np.cos(a)])
+        cam = CameraModel(name, 1920, 1080, K, DIST, look_at_T_world_cam(eye, (0, 0, 0), (0, 0, 1)))
+        cams[name] = cam
+        uv = project_points(K, DIST, inv_T(cam.T_world_cam), tag_corners_tag(0.03))
+        uv = uv + rng.normal(0, 0.05, uv.shape)
+        uv[0, 0] += shift
+        views.append(estimate_tag_pose(name, 4, uv, 0.03, K, DIST))
+    pose = fuse_joint(body, views, cams)
+    assert pose.cameras == ("a",) and [r[0] for r in pose.rejected] == ["b"]
+    assert np.linalg.norm(pose.T_world_body[:3, 3]) < 1e-3  # keeping b: about 6 mm off
+
+
 def test_relative_pose_covariance_adds_up():
     rng = np.random.default_rng(7)
     cams = _cameras()

@@ -437,6 +437,27 @@ class CoilCentreResult:
     rms_mm: float  # pivot fit residual
     shift_mm: float  # how far the origin moved
     rotation_deg: float  # how far the axes turned (0 without a handle pivot)
+    poses_used: int = 0  # of the centre pivot, after dropping poses off by > 3 sigma
+    handle_rms_mm: float | None = None  # the handle pivot's residual, when there is one
+    handle_poses_used: int = 0
+
+
+def _robust_pivot(T: Sequence[np.ndarray] | np.ndarray, min_tilt_deg: float):
+    """Pivot fit refitted once without poses off by > 3 sigma (MAD; as a digitization does).
+
+    A single mistracked frame (a partly hidden tag read wrongly) is metres of leverage
+    for a least-squares pivot: one 20 mm pose moved a handle mark 0.7 mm.
+    """
+    T = np.asarray(T, dtype=float)
+    res = pivot_calibration(T, min_tilt_deg=min_tilt_deg)
+    r = np.linalg.norm(
+        np.einsum("nij,j->ni", T[:, :3, :3], res.tip_pointer) + T[:, :3, 3] - res.pivot_tracker,
+        axis=1,
+    )
+    keep = r <= max(3.0 * 1.4826 * float(np.median(r)), 0.5e-3)
+    if keep.all():
+        return res, len(T)
+    return pivot_calibration(T[keep], min_tilt_deg=min_tilt_deg), int(keep.sum())
 
 
 def coil_centre_from_pivot(
@@ -453,12 +474,14 @@ def coil_centre_from_pivot(
     in a divot and the coil is rocked about two axes. The axes are kept, since a
     pivot cannot see them; ``T_world_coil_handle`` (the same, pivoting on a mark on
     the handle's axis) turns +x towards that mark, keeping +z as close as it can.
+    Either fit is made again without the poses it explains worse than 3 sigma.
     """
+    mark, n_mark = None, 0
     try:
-        centre = pivot_calibration(T_world_coil, min_tilt_deg=min_tilt_deg)
+        centre, n_centre = _robust_pivot(T_world_coil, min_tilt_deg)
         R = np.eye(3)
         if T_world_coil_handle is not None:
-            mark = pivot_calibration(T_world_coil_handle, min_tilt_deg=min_tilt_deg)
+            mark, n_mark = _robust_pivot(T_world_coil_handle, min_tilt_deg)
             x = mark.tip_pointer - centre.tip_pointer
             if np.linalg.norm(x) < 0.02:
                 raise LayoutError(
@@ -480,6 +503,9 @@ def coil_centre_from_pivot(
         centre.rms_mm,
         1000.0 * float(np.linalg.norm(centre.tip_pointer)),
         float(np.degrees(rotation_angle_rad(R))),
+        n_centre,
+        None if mark is None else mark.rms_mm,
+        n_mark,
     )
 
 

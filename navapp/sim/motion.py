@@ -217,3 +217,30 @@ class CoilTrajectory:
         dx, dy, _ = self._tremor_xy(t)
         yaw = self._tremor_yaw(t)[2]
         return T @ make_T(so3_exp([0.0, 0.0, yaw]), [dx, dy, 0.0])
+
+
+@dataclass(frozen=True)
+class CoilPivot:
+    """The coil rocked with ``point_coil`` held still at ``divot_world`` (a coil calibration).
+
+    Tilts about the coil's own x and y axes and a spin about its z axis, each a sinusoid
+    of ``cycles[k]`` periods over ``period_s``, applied to the untilted pose ``T_world_base``
+    (which puts ``point_coil`` at the divot).
+    """
+
+    T_world_base: Array  # (4, 4) true coil frame, untilted
+    point_coil: Array  # (3,) the point resting in the divot, true coil frame
+    amplitude_rad: Array  # (3,) about x, y, z
+    cycles: Array  # (3,)
+    period_s: float
+
+    @property
+    def divot_world(self) -> Array:
+        return self.T_world_base[:3, :3] @ self.point_coil + self.T_world_base[:3, 3]
+
+    def T_world_coil(self, t: float) -> Array:
+        phase = 2 * np.pi * self.cycles * t / self.period_s
+        phase[1] += np.pi / 2  # x and y out of step: the coil circles, not just sways
+        w = self.amplitude_rad * np.sin(phase)
+        R = self.T_world_base[:3, :3] @ so3_exp([w[0], w[1], 0.0]) @ so3_exp([0.0, 0.0, w[2]])
+        return make_T(R, self.divot_world - R @ self.point_coil)

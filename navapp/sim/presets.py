@@ -122,6 +122,32 @@ class DigitizationSpec:
 
 
 @dataclass(frozen=True)
+class CoilPivotSpec:
+    """The coil rocked on a divot fixed to the world: the recording ``calibrate coil-centre`` reads.
+
+    ``point_coil`` (true coil frame) rests in the divot: the centre of the scalp-facing
+    surface (the origin), or a mark along the handle for the ``--handle`` recording. The
+    coil starts as if on the scalp at ``direction_head`` (handle ``handle_head``, raised by
+    ``height_m`` so its wings clear the head) and tilts by up to ``tilt_deg`` about its x
+    and y axes and ``spin_deg`` about its z axis, ``cycles`` swings of each over
+    ``period_frames``. rig.json declares the coil frame as a hand-measured mount would:
+    origin at ``declared_offset_m`` and axes turned by ``declared_rpy_deg`` (z*y*x), both
+    in the true coil frame; ``truth/coil_pivot.json`` says where the truth is in it.
+    """
+
+    point_coil: Vec3 = (0.0, 0.0, 0.0)
+    direction_head: Vec3 = (0.0, 0.5, 0.85)  # above the forehead: both front cameras see the tag
+    handle_head: Vec3 = (0.0, -1.0, 0.0)
+    height_m: float = 0.03
+    tilt_deg: tuple[float, float] = (22.0, 20.0)
+    spin_deg: float = 15.0
+    cycles: tuple[float, float, float] = (2.0, 2.0, 1.0)  # about x, y, z
+    period_frames: int = 60  # navapp simulate's default length
+    declared_offset_m: Vec3 = (0.012, -0.018, -0.025)
+    declared_rpy_deg: Vec3 = (2.0, -3.0, 4.0)
+
+
+@dataclass(frozen=True)
 class CoilTargetSpec:
     """A stimulation target: the surface point along ``direction_head`` and a handle direction."""
 
@@ -271,6 +297,7 @@ class SimParams:
     events: Events = field(default_factory=Events)
     pointer: PointerSpec | None = None  # a stylus body; with ``digitization``, a session
     digitization: DigitizationSpec | None = None
+    coil_pivot: CoilPivotSpec | None = None  # the coil rocked on a divot instead of targets
     fps: float = 30.0
     # Resting head in the world (z up): a pose that is not the identity, so convention
     # mistakes in a tracker cannot hide behind it.
@@ -338,6 +365,14 @@ REGISTRATION_HEAD = HeadSpec(
     mesh_offset_m=(0.004, -0.006, 0.009),
 )
 
+# Calibrating the coil (``navapp calibrate coil-centre``): no head sway, the coil rocked on
+# a divot above the forehead, first on its centre, then (``--handle``) on a mark 60 mm along
+# its x axis, the handle's direction.
+STILL = Motion(
+    sway_rotation_deg=0.0, sway_translation_m=0.0, coil_static=True, tremor_m=0.0, tremor_deg=0.0
+)
+HANDLE_MARK_COIL = (0.06, 0.0, 0.0)
+
 PRESETS: dict[str, SimParams] = {
     "paper": SimParams("paper", events=PAPER_EVENTS),
     "registration": SimParams(
@@ -348,15 +383,14 @@ PRESETS: dict[str, SimParams] = {
         events=PAPER_EVENTS,
     ),
     "noextrinsics": SimParams("noextrinsics", events=PAPER_EVENTS, write_extrinsics=False),
-    "static": SimParams(
-        "static",
-        motion=Motion(
-            sway_rotation_deg=0.0,
-            sway_translation_m=0.0,
-            coil_static=True,
-            tremor_m=0.0,
-            tremor_deg=0.0,
-        ),
+    "static": SimParams("static", motion=STILL),
+    # 10 frames/s: a slow rocking (6 s for 60 frames) in few frames.
+    "coilpivot": SimParams("coilpivot", motion=STILL, coil_pivot=CoilPivotSpec(), fps=10.0),
+    "coilhandle": SimParams(
+        "coilhandle",
+        motion=STILL,
+        coil_pivot=CoilPivotSpec(point_coil=HANDLE_MARK_COIL),
+        fps=10.0,
     ),
     "hard": SimParams(
         "hard",

@@ -5,7 +5,9 @@ Layout (DESIGN.md): ``rig.json`` (what a tracker may know: no extrinsics for
 ``truth/rig.json`` (the true rig), ``truth/poses.jsonl``, ``truth/visibility.jsonl``,
 ``truth/scene.json``. A scene with a scripted digitization also writes ``session.json``
 (the operator's step log: input a tracker may read), ``truth/registration.json``
-(``T_head_mri_true``, the fiducials) and ``truth/pointer.json`` (``tip_pointer``).
+(``T_head_mri_true``, the fiducials) and ``truth/pointer.json`` (``tip_pointer``). A
+coil pivot (``coilpivot``, ``coilhandle``) writes ``truth/coil_pivot.json``: the pivot point
+and the true coil frame in the frame rig.json declares (``truth/rig.json`` has the true one).
 Encoding and writing overlap with rendering the next frame.
 """
 
@@ -20,7 +22,7 @@ from pathlib import Path
 from navapp.anatomy.digitize import session_to_json
 from navapp.cameras.recording import RecordingWriter
 from navapp.config import save_rig
-from navapp.geometry import as_list
+from navapp.geometry import as_list, inv_T, transform_points
 from navapp.sim.presets import SimParams
 from navapp.sim.scene import SceneState, SimScene
 
@@ -102,6 +104,24 @@ def _write(scene: SimScene, out_dir: Path, frames: int, image_scale: float, t0: 
         info["session_frames"] = scene.session_frames
     (truth_dir / "scene.json").write_text(json.dumps(info, indent=1))
     _write_registration_truth(scene, out_dir, frames)
+    _write_coil_pivot_truth(scene, truth_dir)
+
+
+def _write_coil_pivot_truth(scene: SimScene, truth_dir: Path) -> None:
+    """Where the declared coil frame is wrong: what ``calibrate coil-centre`` should find."""
+    if scene.coil_pivot is None:
+        return
+    T_declared_coil = inv_T(scene.T_coil_declared)
+    point = scene.coil_pivot.point_coil
+    d = {
+        "body": "coil",
+        "T_declared_coil": as_list(T_declared_coil),  # true coil frame in the declared one
+        "centre_declared": as_list(T_declared_coil[:3, 3]),  # the true origin
+        "pivot_coil": as_list(point),  # the point resting in the divot, true coil frame
+        "pivot_declared": as_list(transform_points(T_declared_coil, point)),
+        "divot_world": as_list(scene.coil_pivot.divot_world),
+    }
+    (truth_dir / "coil_pivot.json").write_text(json.dumps(d, indent=1))
 
 
 def _write_registration_truth(scene: SimScene, out_dir: Path, frames: int) -> None:

@@ -6,7 +6,9 @@ live demo (any frame, any order) and the tests (a handful of frames) both need.
 Bodies are generic (a name, mesh parts, tags, a pose as a function of time), so a
 pointer is one ``add_body`` call. A preset with a ``pointer`` gets a stylus body; with a
 ``digitization`` as well, a scripted registration session (``navapp.sim.digitization``)
-runs before the coil is picked up, and ``session_steps`` is the operator's log of it.
+runs before the coil is picked up, and ``session_steps`` is the operator's log of it. A
+preset with a ``coil_pivot`` rocks the coil on a divot instead, and declares the coil
+frame wrongly in ``rig_for_recording`` (``T_coil_declared``) for a calibration to correct.
 """
 
 from __future__ import annotations
@@ -25,7 +27,14 @@ from navapp.geometry import inv_T, look_at_T_world_cam, make_T, so3_exp
 from navapp.sim.bodies import HeadModel, MeshPart, figure8_coil, place_head_tag, stylus
 from navapp.sim.digitization import DigitizationScript, PoseChooser, ViewCamera, parked_pose
 from navapp.sim.events import CameraEvent, EventSchedule
-from navapp.sim.motion import CoilTarget, CoilTrajectory, HeadSway, unit
+from navapp.sim.motion import (
+    CoilPivot,
+    CoilTarget,
+    CoilTrajectory,
+    HeadSway,
+    T_head_coil_on_surface,
+    unit,
+)
 from navapp.sim.presets import CameraSpec, SimParams, get_params
 from navapp.sim.render import (
     LIGHT_TINT_BGR,
@@ -130,6 +139,10 @@ class SimScene:
             tremor_deg=m.tremor_deg,
             static=m.coil_static,
         )
+        self.coil_pivot: CoilPivot | None = None
+        self.T_coil_declared = np.eye(4)  # the coil frame rig.json declares, in the true one
+        if p.coil_pivot is not None:
+            self._make_coil_pivot()
         self._bodies = {
             "head": _Body("head", [self.head.part], head_tags, self._T_world_head),
             "coil": _Body("coil", coil_parts, coil_tags, self._T_world_coil),
@@ -161,6 +174,13 @@ class SimScene:
         self.rig_for_recording = (
             self.rig if self.params.write_extrinsics else Rig("tag36h11", unposed, bodies)
         )
+        if self.params.coil_pivot is not None:
+            T_declared_coil = inv_T(self.T_coil_declared)
+            tags = tuple(
+                TagSpec(t.id, t.size_m, T_declared_coil @ t.T_body_tag) for t in bodies["coil"].tags
+            )
+            declared = {**bodies, "coil": BodySpec("coil", tags)}
+            self.rig_for_recording = Rig("tag36h11", self.rig_for_recording.cameras, declared)
         self._textures = {t.id: tag_texture(t.id) for b in self._bodies.values() for t in b.tags}
         self._cache = None
 
@@ -183,6 +203,22 @@ class SimScene:
             raise ValueError(f"body {name!r}: tag ids {sorted(clash)} are already used")
         self._bodies[name] = _Body(name, list(parts), list(tags), T_world_body)
         self._update_rig()
+
+    def _make_coil_pivot(self) -> None:
+        """The rocking coil and the coil frame rig.json will declare (CoilPivotSpec)."""
+        cp = self.params.coil_pivot
+        p, n = self.head.surface(unit(cp.direction_head))
+        T_head_base = T_head_coil_on_surface(p, n, unit(cp.handle_head), cp.height_m)
+        self.coil_pivot = CoilPivot(
+            self.T_world_head_rest @ T_head_base,
+            np.asarray(cp.point_coil, float),
+            np.radians([*cp.tilt_deg, cp.spin_deg]),
+            np.asarray(cp.cycles, float),
+            cp.period_frames / self.fps,
+        )
+        rx, ry, rz = np.radians(cp.declared_rpy_deg)
+        R = so3_exp([0, 0, rz]) @ so3_exp([0, ry, 0]) @ so3_exp([rx, 0, 0])
+        self.T_coil_declared = make_T(R, cp.declared_offset_m)
 
     def _add_pointer(self, unscaled: SimParams) -> None:
         """The stylus body, scripted when the preset has a digitization, else lying out of view."""
@@ -265,6 +301,8 @@ class SimScene:
         return self.T_world_head_rest @ self.head_sway.T_rest_head(t)
 
     def _T_world_coil(self, t: float) -> Array:
+        if self.coil_pivot is not None:
+            return self.coil_pivot.T_world_coil(t)
         if self.script is not None:  # the coil waits out of view until the pointer is done
             t0 = self.script.coil_start_frame / self.fps
             if t < t0:

@@ -353,7 +353,11 @@ def fuse_joint(
         if rms.max() <= OUTLIER_TRIGGER_PX:
             break
         # Leave-one-out on the worst few: a bad view drags the joint fit towards
-        # itself, so judge each suspect against a fit made without it.
+        # itself, so judge each suspect against a fit made without it. Drop the one
+        # whose absence leaves the others agreeing (within noise), and of those the
+        # one they explain worst: of two disagreeing views, the one that fits its own
+        # corners stays, even when the other, oblique one explains it worse.
+        floor = OUTLIER_MIN_PX / OUTLIER_FACTOR
         best = None
         for i in np.argsort(rms)[::-1][:3]:
             keep = [k for k in range(len(prob.views)) if k != i]
@@ -362,9 +366,10 @@ def fuse_joint(
             r_i = _build(body, [prob.views[i]], cameras).residuals(T_i)
             err = float(np.sqrt(np.mean(r_i[0::2] ** 2 + r_i[1::2] ** 2)))
             rest = float(np.median(_view_rms(sub, T_i)))
-            if best is None or err > best[0]:
-                best = (err, rest, i, sub, T_i, H_i)
-        err, rest, i, sub, T_i, H_i = best
+            key = (max(rest, floor), -err)
+            if best is None or key < best[0]:
+                best = (key, err, rest, i, sub, T_i, H_i)
+        _, err, rest, i, sub, T_i, H_i = best
         if err <= max(OUTLIER_MIN_PX, OUTLIER_FACTOR * rest):
             break
         v = prob.views[i]

@@ -16,6 +16,7 @@ a missed tag, since another view usually sees it).
 
 from __future__ import annotations
 
+import atexit
 import threading
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -88,7 +89,10 @@ class _PerThread:
     Neither backend is safe to share between threads, and pupil-apriltags'
     destructor can corrupt the heap (upstream PR #65: seen here as a later abort
     inside OpenCV), so every detector made is kept in a process-wide registry and
-    shared by all TagDetector objects with the same configuration.
+    shared by all TagDetector objects with the same configuration. At exit they are
+    disarmed rather than destroyed: pupil-apriltags frees the tag families before the
+    detector that still uses them, so its destructor at interpreter shutdown segfaulted
+    now and then (SIGSEGV after ``calibrate coil-centre`` had written its rig).
     """
 
     _registry: ClassVar[list] = []  # every detector ever made: never garbage-collected
@@ -115,6 +119,17 @@ class _PerThread:
             with self._lock:
                 self._registry.append(det)
         return det
+
+    @classmethod
+    def disarm_all(cls) -> None:
+        """Keep pupil-apriltags' ``__del__`` from freeing anything (the OS reclaims it)."""
+        with cls._lock:
+            for det in cls._registry:
+                if hasattr(det, "tag_detector_ptr"):
+                    det.tag_detector_ptr = None
+
+
+atexit.register(_PerThread.disarm_all)
 
 
 class TagDetector:
