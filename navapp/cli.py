@@ -96,6 +96,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         loop_s=args.loop_s,
         unity_port=args.unity_port,
         igtl_port=args.igtl_port,
+        allow_hosts=tuple(args.allow_host),
+        igtl_host=args.igtl_host,
         session_dir=args.session,
     )
 
@@ -110,6 +112,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         tls=args.tls,
         unity_port=args.unity_port,
         igtl_port=args.igtl_port,
+        allow_hosts=tuple(args.allow_host),
+        igtl_host=args.igtl_host,
     )
 
 
@@ -130,6 +134,20 @@ def _add_serve_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tls", action="store_true", help="https with a self-signed certificate")
     p.add_argument("--unity-port", type=int, default=5005, help="Unity stream (5005); 0: off")
     p.add_argument("--igtl-port", type=int, default=18944, help="OpenIGTLink (18944); 0: off")
+    p.add_argument(
+        "--allow-host",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="a host name the browser may use for this server (besides its address and "
+        "localhost), e.g. navpc.local; repeat for more",
+    )
+    p.add_argument(
+        "--igtl-host",
+        metavar="ADDR",
+        help="interface for OpenIGTLink, which has no authentication (default: --host on "
+        "loopback, else 127.0.0.1: only this machine)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:

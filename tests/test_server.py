@@ -254,28 +254,53 @@ def test_stalled_camera_degrades_and_recovers(service) -> None:
     assert wait_until(lambda: server.app.state.cameras["cam1"].state != "no frame", 5)
 
 
+class _NoRedirect(urllib.request.HTTPRedirectHandler):
+    def redirect_request(self, *args, **kwargs):  # a 303 is the answer under test
+        return None
+
+
 def test_token_is_required_off_loopback(service) -> None:
+    """The token: 401 without it; ``?token=`` sets the cookie and redirects to the same
+    address without the token (it leaves the address bar); the cookie or a Bearer header
+    then carries it."""
     th, server = service
     from aiohttp import web
 
+    from navapp.server.guard import DoorPolicy
+
+    policy = DoorPolicy("127.0.0.1", 0, token="s3cret")
+
     async def start() -> tuple[web.AppRunner, int]:
-        runner = web.AppRunner(build_web_app(server.app, server.scene, "s3cret"))
+        runner = web.AppRunner(build_web_app(server.app, server.scene, policy))
         await runner.setup()
         site = web.TCPSite(runner, "127.0.0.1", 0)
         await site.start()
-        return runner, site._server.sockets[0].getsockname()[1]
+        policy.port = site._server.sockets[0].getsockname()[1]
+        return runner, policy.port
 
     runner, port = th.call(start)
+    opener = urllib.request.build_opener(_NoRedirect)
     try:
         base = f"http://127.0.0.1:{port}"
         with pytest.raises(urllib.error.HTTPError) as e:
             urllib.request.urlopen(base + "/api/status", timeout=5)
         assert e.value.code == 401
-        with urllib.request.urlopen(base + "/api/status?token=s3cret", timeout=5) as r:
-            assert r.status == 200 and "navapp_token=s3cret" in r.headers["Set-Cookie"]
+        with pytest.raises(urllib.error.HTTPError) as e:
+            opener.open(base + "/side?token=s3cret&x=1", timeout=5)
+        assert e.value.code == 303 and e.value.headers["Location"] == "/side?x=1"
+        cookie = e.value.headers["Set-Cookie"]
+        assert "navapp_token=s3cret" in cookie and "HttpOnly" in cookie
+        assert "SameSite=Strict" in cookie and "Secure" not in cookie  # no TLS here
+        req = urllib.request.Request(base + "/side?x=1", headers={"Cookie": cookie.split(";")[0]})
+        with urllib.request.urlopen(req, timeout=5) as r:
+            assert r.status == 200
         req = urllib.request.Request(base + "/", headers={"Authorization": "Bearer s3cret"})
         with urllib.request.urlopen(req, timeout=5) as r:
             assert r.status == 200
+        req = urllib.request.Request(base + "/", headers={"Authorization": "Bearer wrong"})
+        with pytest.raises(urllib.error.HTTPError) as e:
+            urllib.request.urlopen(req, timeout=5)
+        assert e.value.code == 401
     finally:
         th.call(runner.cleanup)
 

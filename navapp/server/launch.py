@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import ipaddress
 import signal
 import sys
 import tempfile
@@ -15,21 +14,13 @@ import numpy as np
 
 from navapp.anatomy import Anatomy
 from navapp.geometry import transform_points
+from navapp.netaddr import is_loopback
 from navapp.server.app import NavApp
 from navapp.server.web import Server, new_token, self_signed_context
 from navapp.streams import StreamHub
 from navapp.targeting import OnTargetMonitor, OnTargetThresholds, Target
 
 DEMO_TARGETS = ("C3", "F3")
-
-
-def is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def demo_app(
@@ -126,11 +117,20 @@ def make_server(
     tls: bool,
     cert_dir: Path,
     device_calibrations: dict[str, str] | None = None,
+    allow_hosts: tuple[str, ...] = (),
 ) -> Server:
     """Localhost needs no token; any other interface does (printed in the URL)."""
     token = None if is_loopback(host) else new_token()
     ctx = self_signed_context(cert_dir, host) if tls else None
-    return Server(app, host, port, token=token, tls=ctx, device_calibrations=device_calibrations)
+    return Server(
+        app,
+        host,
+        port,
+        token=token,
+        tls=ctx,
+        device_calibrations=device_calibrations,
+        allow_hosts=allow_hosts,
+    )
 
 
 def run_demo(
@@ -139,11 +139,13 @@ def run_demo(
     tls: bool = False,
     unity_port: int | None = None,
     igtl_port: int | None = None,
+    allow_hosts: tuple[str, ...] = (),
+    igtl_host: str | None = None,
     **kw: Any,
 ) -> int:
     app = demo_app(**kw)
-    server = make_server(app, host, port, tls, Path.home() / ".navapp")
-    streams = StreamHub.for_server(server, unity_port, igtl_port)
+    server = make_server(app, host, port, tls, Path.home() / ".navapp", allow_hosts=allow_hosts)
+    streams = StreamHub.for_server(server, unity_port, igtl_port, igtl_host)
     cams = ", ".join(f"{c.name} {c.width}x{c.height}" for c in app.rig.cameras)
     banner = f"navapp demo: simulated rig ({cams}) at {app.source.fps:.0f} fps"
     asyncio.run(serve_forever(server, banner, streams))
@@ -197,6 +199,8 @@ def run_site(
     tls: bool = False,
     unity_port: int | None = None,
     igtl_port: int | None = None,
+    allow_hosts: tuple[str, ...] = (),
+    igtl_host: str | None = None,
 ) -> int:
     from navapp.calibration.intrinsics import CalibrationError, load_intrinsics
     from navapp.cameras.webcam import WebcamSource
@@ -225,8 +229,8 @@ def run_site(
         session_dir=(config.parent / session) if session else None,
         rig_files=rig_files,
     )
-    server = make_server(app, host, port, tls, config.parent / ".navapp", devices)
-    streams = StreamHub.for_server(server, unity_port, igtl_port)
+    server = make_server(app, host, port, tls, config.parent / ".navapp", devices, allow_hosts)
+    streams = StreamHub.for_server(server, unity_port, igtl_port, igtl_host)
     banner = f"navapp run: {len(specs)} webcams from {config}"
     asyncio.run(serve_forever(server, banner, streams))
     return 0

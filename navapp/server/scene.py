@@ -33,6 +33,7 @@ from navapp.geometry import quat_wxyz_from_R
 from navapp.server.app import AppError, NavApp, NotFoundError
 from navapp.server.ar import VirtualCamera, Warper, virtual_camera, viser_camera_pose
 from navapp.server.live import NavState
+from navapp.server.viser_seal import SealedViser
 
 GREEN = (40, 200, 90)
 AMBER = (240, 170, 30)
@@ -119,10 +120,11 @@ class ClientView:
 class SceneView:
     """Owns the viser server and mirrors ``NavState`` into it."""
 
-    def __init__(self, app: NavApp, port: int = 0, jpeg_quality: int = 75) -> None:
+    def __init__(self, app: NavApp, jpeg_quality: int = 75) -> None:
         self.app = app
-        self.server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
-        self.port = self.server.get_port()
+        # Reachable only through the front door (a private socket and a secret).
+        self.sealed = SealedViser()
+        self.server = self.sealed.server
         self.jpeg_quality = jpeg_quality
         self.warper = Warper()
         self.views: dict[int, ClientView] = {}
@@ -820,4 +822,4 @@ class SceneView:
         return dict(self.views)
 
     def stop(self) -> None:
-        self.server.stop()
+        self.sealed.stop()

@@ -1,8 +1,8 @@
 """aiohttp, the one front door: static pages, the JSON API, frame streams, and viser.
 
-viser listens on loopback without authentication or TLS; this server proxies its page and
-websocket under ``/viser/`` so one port carries TLS and the access token. With a token,
-every request needs it (``?token=`` once, which sets a cookie, or ``Authorization: Bearer``).
+viser listens on a private Unix socket with a secret (``viser_seal.py``); this server
+proxies its page and websocket under ``/viser/`` so one port carries TLS, the Host and
+Origin checks and the access token (``guard.py``: who may talk to the front door).
 Bad input gets a 4xx JSON answer ``{"error": ...}``; nothing a request does can stop
 tracking (handlers only touch app state on the app's loop, never block it).
 """
@@ -11,14 +11,12 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import hmac
 import io
 import json
 import secrets
 import ssl
 import subprocess
 import time
-import urllib.parse
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -36,11 +34,12 @@ from navapp.calibration.intrinsics import DEFAULT_MAX_VIEWS
 from navapp.cameras.browser import UnknownDeviceError, UploadError
 from navapp.server.app import AppError, NavApp, NotFoundError
 from navapp.server.devices import DeviceBusyError, DeviceHub, annotate_device
+from navapp.server.guard import DoorPolicy, guard_middleware
 from navapp.server.scene import VIEWER_KEY_RE, VIEWER_PATH, SceneView
 from navapp.server.views import annotate
 
 STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
-COOKIE = "navapp_token"
+SCENE_URL = "http://viser"  # the host is a placeholder: the connector's Unix socket decides
 STREAM_FPS = 15.0
 MAX_JSON_BYTES = 64 * 1024
 MAX_UPLOAD_BYTES = 8 * 1024 * 1024
@@ -77,31 +76,15 @@ async def errors_middleware(request: web.Request, handler: Any) -> web.StreamRes
         return _json_error(500, f"internal error: {type(e).__name__}")
 
 
-def auth_middleware(token: str | None) -> Any:
-    @web.middleware
-    async def check(request: web.Request, handler: Any) -> web.StreamResponse:
-        if token is None:
-            return await handler(request)
-        given = request.query.get("token") or request.cookies.get(COOKIE)
-        auth = request.headers.get("Authorization", "")
-        if auth.startswith("Bearer "):
-            given = auth[7:]
-        if not given or not hmac.compare_digest(given, token):
-            return _json_error(401, "access token required: open the link printed at start")
-        resp = await handler(request)
-        if request.query.get("token") and not resp.prepared:
-            resp.set_cookie(COOKIE, token, httponly=True, samesite="Strict")
-        return resp
-
-    return check
-
-
 @web.middleware
 async def headers_middleware(request: web.Request, handler: Any) -> web.StreamResponse:
     resp = await handler(request)
     if not resp.prepared:
         resp.headers.setdefault("X-Content-Type-Options", "nosniff")
         resp.headers.setdefault("Content-Security-Policy", "frame-ancestors 'self'")
+        # Other sites may not embed our images or frames, nor learn our addresses (tokens).
+        resp.headers.setdefault("Cross-Origin-Resource-Policy", "same-origin")
+        resp.headers.setdefault("Referrer-Policy", "no-referrer")
         resp.headers.setdefault("Cache-Control", "no-store")
     return resp
 
@@ -545,39 +528,21 @@ async def viser_page(request: web.Request) -> web.StreamResponse:
     if key is None and tail in ("", "index.html"):
         q = f"?{request.query_string}" if request.query_string else ""
         raise web.HTTPFound(f"/viser/v/{secrets.token_urlsafe(9)}/{q}")
-    scene = request.app[SCENE_KEY]
     tail = tail or "index.html"
     if ".." in tail.split("/"):
         raise NotFoundError("no such file")
-    url = f"http://127.0.0.1:{scene.port}/{tail}"
     session: aiohttp.ClientSession = request.app[HTTP_KEY]
-    async with session.get(url) as r:
+    async with session.get(f"{SCENE_URL}/{tail}") as r:
         body = await r.read()
         if r.status != 200:
             return _json_error(r.status, f"viser: {tail} not found")
         return web.Response(body=body, content_type=r.content_type)
 
 
-def same_origin(request: web.Request) -> bool:
-    """A browser's websocket must come from a page of this server: browsers do not apply
-    the same-origin policy to websockets, so a page elsewhere could otherwise drive the
-    scene with the cookie of a logged-in tablet. Clients that send no Origin (not
-    browsers) are let through; the token still applies to them."""
-    origin = request.headers.get("Origin")
-    if origin is None:
-        return True
-    u = urllib.parse.urlsplit(origin)
-    scheme = "https" if request.secure else "http"
-    return u.scheme == scheme and u.netloc.lower() == request.host.lower()
-
-
 async def viser_ws(request: web.Request, key: str | None = None) -> web.StreamResponse:
     """Pipe a browser's websocket to viser's; each direction awaits its own writes, so a
-    browser that stops reading stalls only its own pipe (viser coalesces meanwhile)."""
-    if not same_origin(request):
-        origin = request.headers.get("Origin")
-        return _json_error(403, f"websocket from another origin ({origin:.80}) refused")
-    scene = request.app[SCENE_KEY]
+    browser that stops reading stalls only its own pipe (viser coalesces meanwhile). The
+    guard has checked the Host, the Origin and the token already."""
     offered = [p.strip() for p in request.headers.get("Sec-WebSocket-Protocol", "").split(",")]
     protos = tuple(p for p in offered if p)
     ws = web.WebSocketResponse(protocols=protos, max_msg_size=0, compress=False, heartbeat=None)
@@ -586,7 +551,7 @@ async def viser_ws(request: web.Request, key: str | None = None) -> web.StreamRe
     path = f"{VIEWER_PATH}{key}" if key else "/"
     try:
         upstream = await session.ws_connect(
-            f"ws://127.0.0.1:{scene.port}{path}",
+            f"{SCENE_URL}{path}",
             protocols=(ws.ws_protocol,) if ws.ws_protocol else (),
             max_msg_size=0,
             compress=0,
@@ -625,10 +590,10 @@ async def _redirect_viser(request: web.Request) -> web.StreamResponse:
 
 # ---- assembly ------------------------------------------------------------------------------
 def build_web_app(
-    app: NavApp, scene: SceneView, token: str | None, url: Callable[[], str] | None = None
+    app: NavApp, scene: SceneView, policy: DoorPolicy, url: Callable[[], str] | None = None
 ) -> web.Application:
     w = web.Application(
-        middlewares=[headers_middleware, auth_middleware(token), errors_middleware],
+        middlewares=[headers_middleware, guard_middleware(policy), errors_middleware],
         client_max_size=MAX_UPLOAD_BYTES,
     )
     w[APP_KEY] = app
@@ -639,7 +604,11 @@ def build_web_app(
     w[DEVICES_KEY] = app.devices
 
     async def on_startup(wa: web.Application) -> None:
-        wa[HTTP_KEY] = aiohttp.ClientSession()
+        # viser is reached on its private socket, each request carrying the scene secret.
+        wa[HTTP_KEY] = aiohttp.ClientSession(
+            connector=aiohttp.UnixConnector(path=scene.sealed.socket_path),
+            headers=scene.sealed.headers,
+        )
 
     async def on_cleanup(wa: web.Application) -> None:
         await wa[HTTP_KEY].close()
@@ -729,8 +698,11 @@ class Server:
         token: str | None = None,
         tls: ssl.SSLContext | None = None,
         device_calibrations: dict[str, str] | None = None,
+        allow_hosts: tuple[str, ...] = (),
     ) -> None:
         self.app = app
+        names = frozenset(h.strip().lower().rstrip(".") for h in allow_hosts if h.strip())
+        self.policy = DoorPolicy(host, port, tls is not None, token, names)
         self.device_calibrations = device_calibrations
         self.host = host
         self.port = port
@@ -752,13 +724,14 @@ class Server:
         self.scene.start()
         self.app.devices = DeviceHub(self.app, self.device_calibrations)
         self._runner = web.AppRunner(
-            build_web_app(self.app, self.scene, self.token, lambda: self.url)
+            build_web_app(self.app, self.scene, self.policy, lambda: self.url)
         )
         await self._runner.setup()
         site = web.TCPSite(self._runner, self.host, self.port, ssl_context=self.tls)
         await site.start()
         if self.port == 0:
             self.port = site._server.sockets[0].getsockname()[1]  # type: ignore[union-attr]
+        self.policy.port = self.port
         return self
 
     async def close(self) -> None:

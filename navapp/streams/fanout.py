@@ -180,16 +180,22 @@ class StreamServer:
     """An asyncio TCP server fanning frames and events out to any number of clients.
 
     Subclasses read what clients send (``serve_input``) and greet them (``greeting``);
-    frames go to every client's slot with ``publish``, events to every queue with
-    ``broadcast``. Everything runs on the loop that called ``start``.
+    frames go to every authorized client's slot with ``publish``, events to every
+    authorized client's queue with ``broadcast``. With ``auth_required`` a client is
+    authorized only once it has authenticated: before that it gets its greeting and the
+    replies to its own commands, nothing else. Everything runs on the loop that called
+    ``start``.
     """
 
     kind = "stream"
 
-    def __init__(self, host: str, port: int, limits: Limits | None = None) -> None:
+    def __init__(
+        self, host: str, port: int, limits: Limits | None = None, *, auth_required: bool = False
+    ) -> None:
         self.host = host
         self.port = port
         self.limits = limits or Limits()
+        self.auth_required = auth_required
         self.clients: dict[int, Client] = {}
         self.dropped: list[str] = []  # why recent clients were dropped (newest last)
         self.served = 0
@@ -220,11 +226,18 @@ class StreamServer:
 
     def publish(self, frame: bytes) -> None:
         for c in self.clients.values():
-            c.channel.offer(frame)
+            if c.authorized:
+                c.channel.offer(frame)
 
     def broadcast(self, data: bytes) -> None:
         for c in list(self.clients.values()):
-            c.channel.event(data)
+            if c.authorized:
+                c.channel.event(data)
+
+    @property
+    def listeners(self) -> int:
+        """Clients that receive frames (the authorized ones): encode only for them."""
+        return sum(c.authorized for c in self.clients.values())
 
     def greeting(self, client: Client) -> list[bytes]:
         return []
@@ -243,6 +256,7 @@ class StreamServer:
         name = f"{self.kind}:{peer[0]}:{peer[1]}" if peer else self.kind
         self.served += 1
         client = Client(self.served, name, Channel(name, writer, self.limits))
+        client.authorized = not self.auth_required
         self.clients[client.id] = client
         for data in self.greeting(client):
             client.channel.event(data)

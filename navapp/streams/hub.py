@@ -17,6 +17,7 @@ from collections import deque
 from typing import TYPE_CHECKING
 
 from navapp.cameras.frames import now_s
+from navapp.netaddr import is_loopback
 from navapp.server.app import AppError
 from navapp.streams import igtl, unity
 from navapp.streams.fanout import Client, Limits
@@ -28,6 +29,7 @@ if TYPE_CHECKING:
     from navapp.server.live import NavState
     from navapp.server.web import Server
 
+
 DEFAULT_UNITY_PORT = 5005
 DEFAULT_IGTL_PORT = 18944
 
@@ -36,7 +38,9 @@ class StreamHub:
     """The Unity JSON stream and the OpenIGTLink server of one app.
 
     A port of ``None`` turns that stream off; 0 picks a free port (tests). Off loopback,
-    commands need ``{"command": "auth", "token": ...}`` with the front door's token first.
+    a Unity client gets its ``hello`` and nothing else (no poses, targets or pulses) until
+    it sends ``{"command": "auth", "token": ...}`` with the front door's token.
+    OpenIGTLink has no authentication: it listens on ``igtl_host`` (default: ``host``).
     """
 
     def __init__(
@@ -48,9 +52,11 @@ class StreamHub:
         *,
         token: str | None = None,
         limits: Limits | None = None,
+        igtl_host: str | None = None,
     ) -> None:
         self.app = app
         self.host = host
+        self.igtl_host = igtl_host or host
         self.limits = limits or Limits()
         self.token = token
         self.unity: UnityServer | None = None
@@ -69,14 +75,24 @@ class StreamHub:
 
     @classmethod
     def for_server(
-        cls, server: Server, unity_port: int | None, igtl_port: int | None
+        cls,
+        server: Server,
+        unity_port: int | None,
+        igtl_port: int | None,
+        igtl_host: str | None = None,
     ) -> StreamHub | None:
         """The streams beside a front door: its host and token; a port of 0 or None is off
-        (the command line's convention), no ports at all: no hub."""
+        (the command line's convention), no ports at all: no hub. OpenIGTLink, which has no
+        authentication, stays on loopback unless ``igtl_host`` names an address."""
         if not unity_port and not igtl_port:
             return None
         return cls(
-            server.app, server.host, unity_port or None, igtl_port or None, token=server.token
+            server.app,
+            server.host,
+            unity_port or None,
+            igtl_port or None,
+            token=server.token,
+            igtl_host=igtl_host or (server.host if server.token is None else "127.0.0.1"),
         )
 
     @property
@@ -90,11 +106,19 @@ class StreamHub:
             raise RuntimeError("StreamHub.start: call it on the app's event loop")
         unity_port, igtl_port = self._ports
         if unity_port is not None:
-            server = UnityServer(self.host, unity_port, self._command, self._hello, self.limits)
+            server = UnityServer(
+                self.host,
+                unity_port,
+                self._command,
+                self._hello,
+                self.limits,
+                auth_required=self.auth_required,
+            )
             self.unity = await self._listen(server, "Unity stream")
         if igtl_port is not None:
             self.igtl = await self._listen(
-                IgtlServer(self.host, igtl_port, self._igtl_hello, self.limits), "OpenIGTLink"
+                IgtlServer(self.igtl_host, igtl_port, self._igtl_hello, self.limits),
+                "OpenIGTLink",
             )
         self._box = self.app.states.subscribe()
         self.app.listeners.append(self._on_change)
@@ -106,7 +130,7 @@ class StreamHub:
         try:
             return await server.start()
         except OSError as e:
-            msg = f"{what}: cannot listen on {self.host}:{server.port} ({e.strerror or e})"
+            msg = f"{what}: cannot listen on {server.host}:{server.port} ({e.strerror or e})"
             self.errors.append(msg)
             self.app.errors.append(msg)
             return None
@@ -127,9 +151,19 @@ class StreamHub:
     def banner(self) -> list[str]:
         out = []
         if self.unity is not None:
-            out.append(f"navapp: Unity stream (JSON lines) on tcp://{self.host}:{self.unity.port}")
+            auth = ", token required" if self.auth_required else ""
+            out.append(
+                f"navapp: Unity stream (JSON lines) on tcp://{self.host}:{self.unity.port}{auth}"
+            )
         if self.igtl is not None:
-            out.append(f"navapp: OpenIGTLink on {self.host}:{self.igtl.port}")
+            where = f"{self.igtl_host}:{self.igtl.port}"
+            if is_loopback(self.igtl_host):
+                out.append(f"navapp: OpenIGTLink on {where} (this machine only)")
+            else:
+                out.append(
+                    f"navapp: OpenIGTLink on {where}: OpenIGTLink clients on this address are "
+                    "NOT authenticated (anyone who reaches it reads the poses)"
+                )
         return out + [f"navapp: {e}" for e in self.errors]
 
     # ---- per frame ----------------------------------------------------------------------
@@ -146,7 +180,7 @@ class StreamHub:
         """Encode ``st`` once per stream (only for streams with clients) and fan it out."""
         self.seq += 1
         time_unix = st.timestamp_s + self.clock_offset_s
-        if self.unity is not None and self.unity.clients:
+        if self.unity is not None and self.unity.listeners:
             t0 = time.perf_counter()
             data = unity.encode(unity.pose_message(st, self.seq, self.clock_offset_s))
             self.encode_us["unity"].append(1e6 * (time.perf_counter() - t0))
@@ -189,7 +223,9 @@ class StreamHub:
             auth_required=self.auth_required,
             bodies=list(self.app.rig.bodies),
         )
-        return [unity.encode(hello), self._targets_line()]
+        if client.authorized:
+            return [unity.encode(hello), self._targets_line()]
+        return [unity.encode(hello)]  # nothing of the patient's before the token
 
     def _igtl_hello(self, client: Client) -> list[bytes]:
         return [igtl.pack_string("TrackingStatus", self._status)]
@@ -206,8 +242,10 @@ class StreamHub:
                 return [unity.encode(unity.ack(cmd.name, cmd.ref, "no token needed"))]
             if not hmac.compare_digest(cmd.token, self.token or ""):
                 return fail("auth: wrong token")
+            fresh = not client.authorized
             client.authorized = True
-            return [unity.encode(unity.ack(cmd.name, cmd.ref, "authorized"))]
+            ack = [unity.encode(unity.ack(cmd.name, cmd.ref, "authorized"))]
+            return ack + ([self._targets_line()] if fresh else [])
         if cmd.name == "set_rate":
             hz = client.channel.set_rate(cmd.hz)
             return [unity.encode(unity.ack(cmd.name, cmd.ref, f"{hz:g} Hz"))]

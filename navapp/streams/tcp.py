@@ -35,8 +35,10 @@ class UnityServer(StreamServer):
         on_command: CommandHandler,
         greeting: Callable[[Client], list[bytes]],
         limits: Limits | None = None,
+        *,
+        auth_required: bool = False,
     ) -> None:
-        super().__init__(host, port, limits)
+        super().__init__(host, port, limits, auth_required=auth_required)
         self._on_command = on_command
         self._greeting = greeting
 
