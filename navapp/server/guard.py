@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import hmac
 import ipaddress
+import time
 import urllib.parse
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -64,6 +66,23 @@ class DoorPolicy:
     tls: bool = False
     token: str | None = None
     allowed_names: frozenset[str] = field(default_factory=frozenset)
+    refused: int = 0  # requests refused by the Host, Origin or token check
+    recent: deque[dict] = field(default_factory=lambda: deque(maxlen=20))
+
+    def refuse(self, request: web.Request, status: int, why: str) -> web.Response:
+        """Count and keep the refusal (someone probing shows in the status), then answer."""
+        self.refused += 1
+        peer = request.remote or "?"
+        self.recent.append({"time_unix": time.time(), "peer": peer, "status": status, "why": why})
+        return _refuse(status, why)
+
+    def to_json(self) -> dict:
+        return {
+            "token_required": self.token is not None,
+            "allowed_names": sorted(self.allowed_names),
+            "refused": self.refused,
+            "recent_refusals": list(self.recent)[-5:],
+        }
 
     @property
     def scheme(self) -> str:
@@ -145,9 +164,11 @@ def guard_middleware(policy: DoorPolicy) -> Any:
         if why is None:
             why = policy.origin_refusal(request)
         if why is not None:
-            return _refuse(403, why)
+            return policy.refuse(request, 403, why)
         if not policy.token_ok(policy.token_given(request)):
-            return _refuse(401, "access token required: open the link printed at start")
+            return policy.refuse(
+                request, 401, "access token required: open the link printed at start"
+            )
         upgrade = request.headers.get("Upgrade", "").lower() == "websocket"
         if policy.token and "token" in request.query and request.method == "GET" and not upgrade:
             resp = web.Response(status=303, headers={"Location": _without_token(request)})

@@ -48,6 +48,7 @@ APP_KEY = web.AppKey("navapp", NavApp)
 SCENE_KEY = web.AppKey("scene", SceneView)
 HTTP_KEY = web.AppKey("http", aiohttp.ClientSession)
 DEVICES_KEY = web.AppKey("devices", DeviceHub)
+POLICY_KEY = web.AppKey("policy", DoorPolicy)
 URL_KEY = web.AppKey("url", object)  # () -> the link to open, token included
 
 
@@ -128,6 +129,7 @@ async def status(request: web.Request) -> web.Response:
     app = request.app[APP_KEY]
     scene = request.app[SCENE_KEY]
     out = app.status_json()
+    out["front_door"] = request.app[POLICY_KEY].to_json()
     out["viewers"] = {
         str(k): {"view": v.mode, "last_ar_frame": v.sent.get("ar", {}).get("frame")}
         for k, v in scene.views.items()
@@ -599,6 +601,7 @@ def build_web_app(
     w[APP_KEY] = app
     w[SCENE_KEY] = scene
     w[URL_KEY] = url or (lambda: "")
+    w[POLICY_KEY] = policy
     if app.devices is None:
         app.devices = DeviceHub(app)
     w[DEVICES_KEY] = app.devices
