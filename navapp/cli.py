@@ -15,6 +15,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from navapp import atomicio
 from navapp.anatomy.errors import AnatomyError
 from navapp.calibration.extrinsics import ExtrinsicsError
 from navapp.cameras.recording import RecordingError
@@ -76,7 +77,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     )
     print(report.table())
     if args.json:
-        Path(args.json).write_text(json.dumps(report.to_json(), indent=1))
+        atomicio.write_text(args.json, json.dumps(report.to_json(), indent=1))
     return 0
 
 

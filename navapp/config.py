@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from navapp import atomicio
 from navapp.jsonio import read_json
 
 SUPPORTED_FAMILIES = ("tag36h11",)
@@ -230,4 +231,5 @@ def rig_to_dict(rig: Rig) -> dict:
 
 
 def save_rig(rig: Rig, path: str | Path) -> None:
-    Path(path).write_text(json.dumps(rig_to_dict(rig), indent=1))
+    """Write ``rig.json`` atomically: safe over its own input (``--rig X --out X``)."""
+    atomicio.write_text(path, json.dumps(rig_to_dict(rig), indent=1))

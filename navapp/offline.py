@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from navapp import atomicio
 from navapp.cameras.recording import FrameError, FrameInfo, Recording, decode_gray
 from navapp.config import Rig
 from navapp.geometry import as_list
@@ -181,7 +182,7 @@ def track_to_file(
     n = len(rec.frames)
     t_start = time.perf_counter()
     t_prev = t_start
-    with open(out_path, "w") as f:
+    with atomicio.atomic_open(out_path) as f:  # under its name only when complete
         for i, r in enumerate(iter_track(rec, rig, detector, fusion, use_roi, on_warning=warn)):
             line = result_to_json(r)
             if navigator is not None:

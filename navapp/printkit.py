@@ -25,6 +25,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from navapp import atomicio
+
 INCH_M = 0.0254
 PT_M = INCH_M / 72.0  # one PDF point
 DEFAULT_DPI = 600
@@ -378,7 +380,7 @@ def write_pages(pages: Sequence[Page], out: str | Path, *, dpi: float, title: st
         raise PrintError(f"{out}: folder {out.parent} does not exist")
     suffix = out.suffix.lower()
     if suffix == ".pdf":
-        out.write_bytes(pdf_bytes(pages, title))
+        atomicio.write_bytes(out, pdf_bytes(pages, title))
         return [out]
     if suffix != ".png":
         raise PrintError(f"{out}: output must end in .pdf or .png")
@@ -390,7 +392,7 @@ def write_pages(pages: Sequence[Page], out: str | Path, *, dpi: float, title: st
         else [out.with_name(f"{out.stem}-{i + 1}{out.suffix}") for i in range(len(pages))]
     )
     for page, path in zip(pages, paths, strict=True):
-        path.write_bytes(png_bytes(rasterize(page, dpi), dpi, f"{title}; {dpi:g} dpi"))
+        atomicio.write_bytes(path, png_bytes(rasterize(page, dpi), dpi, f"{title}; {dpi:g} dpi"))
     return paths
 
 

@@ -48,6 +48,7 @@ from typing import Any
 
 import numpy as np
 
+from navapp import atomicio
 from navapp.geometry import quat_wxyz_from_R, transform_points
 from navapp.targeting import StimulationEvent, Target
 
@@ -311,7 +312,7 @@ class Session:
         except OSError as e:
             raise SessionError(f"{path}: cannot open for writing ({e.strerror})") from None
         if new:
-            _fsync_dir(self.folder)
+            atomicio.fsync_dir(self.folder)
         if self.state.created_s is None:
             self._append("session", {"format": FORMAT, "created": _iso(self._clock())})
 
@@ -430,11 +431,16 @@ class Session:
                 diff.append(f"calibrations {', '.join(changed)}")
             warning = f"the rig differs from this session's ({'; '.join(diff)}); continuing"
         if self.folder is not None:
-            if old is not None and old.get("sha256") != sha and (self.folder / RIG).exists():
-                os.replace(self.folder / RIG, self.folder / f"rig.{old['sha256'][:12]}.json")
-            atomic_write(self.folder / RIG, text.encode())
-            for name, data in blobs.items():
-                atomic_write(self.folder / CALIBRATIONS / name, data)
+            try:
+                if old is not None and old.get("sha256") != sha and (self.folder / RIG).exists():
+                    os.replace(self.folder / RIG, self.folder / f"rig.{old['sha256'][:12]}.json")
+                atomicio.write_text(self.folder / RIG, text)
+                if blobs:
+                    (self.folder / CALIBRATIONS).mkdir(exist_ok=True)
+                for name, data in blobs.items():
+                    atomicio.write_bytes(self.folder / CALIBRATIONS / name, data)
+            except OSError as e:
+                raise SessionError(f"{e.filename}: cannot write ({e.strerror})") from None
         self._append("rig", {"sha256": sha, "cameras": cams, "files": shas, "source": source})
         return warning
 
@@ -578,21 +584,18 @@ def pulses_json(state: SessionState) -> dict:
 
 
 def write_exports(state: SessionState, folder: Path) -> list[Path]:
-    folder.mkdir(parents=True, exist_ok=True)
+    """The four export files, each written atomically (a reader never sees half a file)."""
     out = {
         "targets.csv": targets_csv(state.targets, state.active_id),
         "targets.json": json.dumps(targets_json(state.targets, state.active_id), indent=1),
         "pulses.csv": pulses_csv(state),
         "pulses.json": json.dumps(pulses_json(state), indent=1),
     }
-    paths = []
-    for name, text in out.items():
-        p = folder / name
-        tmp = p.with_suffix(p.suffix + ".tmp")
-        tmp.write_text(text)
-        tmp.replace(p)
-        paths.append(p)
-    return paths
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        return [atomicio.write_text(folder / name, text) for name, text in out.items()]
+    except OSError as e:
+        raise SessionError(f"{e.filename}: cannot write ({e.strerror})") from None
 
 
 TARGET_COLUMNS = [
@@ -716,32 +719,3 @@ def read_targets_csv(
             )
         )
     return out
-
-
-def atomic_write(path: Path, data: bytes) -> None:
-    """Replace ``path`` by ``data`` crash-safely: temp file, fsync, rename, fsync the folder."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except OSError as e:
-        raise SessionError(f"{path}: cannot write ({e.strerror})") from None
-    _fsync_dir(path.parent)
-
-
-def _fsync_dir(folder: Path) -> None:
-    """Make a new file's directory entry durable too (POSIX)."""
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)

@@ -23,14 +23,13 @@ anatomy's fiducials (nasion, lpa, rpa) or 10-20 labels. The tool is a pointer bo
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from navapp import atomicio
 from navapp.anatomy.errors import AnatomyError, RegistrationError
 from navapp.anatomy.meshio import FIDUCIALS
 from navapp.anatomy.model import Anatomy
@@ -355,15 +354,7 @@ class SessionRegistration:
 
     def write(self, path: str | Path) -> None:
         """Write ``to_json`` atomically: an existing file is replaced only by a whole one."""
-        path = Path(path)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "w") as f:
-                json.dump(self.to_json(), f, indent=1)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        atomicio.write_text(path, json.dumps(self.to_json(), indent=1))
 
     def summary_lines(self) -> list[str]:
         out = []

@@ -38,6 +38,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from navapp import atomicio
 from navapp.calibration.boards import BoardSpec, aruco_dictionary
 from navapp.config import DIST_LENGTHS, CameraModel
 
@@ -752,13 +753,14 @@ def calibrate_intrinsics(
 
 def save_calibration(calib: CalibrationResult | CameraIntrinsics, path: str | Path) -> None:
     """Write OpenCV FileStorage: YAML (``.yml``/``.yaml``, as OpenCV's calibration sample
-    writes it), ``.json`` or ``.xml``, chosen by the extension."""
+    writes it), ``.json`` or ``.xml``, chosen by the extension. Composed in memory, then
+    written atomically: a failed write leaves the previous file."""
     path = check_output_path(path)
     result = calib if isinstance(calib, CalibrationResult) else None
     intr = calib.intrinsics if isinstance(calib, CalibrationResult) else calib
     is_json = path.suffix.lower() == ".json"
     try:
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+        fs = cv2.FileStorage(path.name, cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_MEMORY)
     except cv2.error:
         fs = None
     if fs is None or not fs.isOpened():
@@ -796,7 +798,10 @@ def save_calibration(calib: CalibrationResult | CameraIntrinsics, path: str | Pa
         _write_strings(fs, "views", [v.source for v in result.views])
         if result.warnings:
             _write_strings(fs, "warnings", list(result.warnings))
-    fs.release()
+    try:
+        atomicio.write_text(path, fs.releaseAndGetString())
+    except OSError as e:
+        raise CalibrationError(f"{path}: cannot write ({e.strerror})") from None
 
 
 def check_output_path(path: str | Path) -> Path:

@@ -8,7 +8,6 @@ and the rest is used) and strict where nothing would make sense (no rig, no fram
 from __future__ import annotations
 
 import csv
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,7 +16,7 @@ import cv2
 import numpy as np
 import simplejpeg
 
-from navapp.config import Rig, load_rig, rig_to_dict
+from navapp.config import Rig, load_rig, save_rig
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png")
 
@@ -148,7 +147,7 @@ class RecordingWriter:
         self.rig = rig
         self.ext = ext
         self.jpeg_quality = jpeg_quality
-        (self.path / "rig.json").write_text(json.dumps(rig_to_dict(rig), indent=1))
+        save_rig(rig, self.path / "rig.json")
         for c in rig.cameras:
             (self.path / c.name).mkdir(exist_ok=True)
         self._csv = open(self.path / "frames.csv", "w", newline="")  # noqa: SIM115

@@ -19,6 +19,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
+from navapp import atomicio
 from navapp.anatomy.digitize import session_to_json
 from navapp.cameras.recording import RecordingWriter
 from navapp.config import save_rig
@@ -63,8 +64,8 @@ def _write(scene: SimScene, out_dir: Path, frames: int, image_scale: float, t0: 
         RecordingWriter(
             out_dir, scene.rig_for_recording, ".jpg", scene.params.sensor.jpeg_quality
         ) as writer,
-        open(truth_dir / "poses.jsonl", "w") as poses_f,
-        open(truth_dir / "visibility.jsonl", "w") as vis_f,
+        atomicio.atomic_open(truth_dir / "poses.jsonl") as poses_f,
+        atomicio.atomic_open(truth_dir / "visibility.jsonl") as vis_f,
         ThreadPoolExecutor(max_workers=1) as pool,
     ):
         pending: Future | None = None
@@ -102,7 +103,7 @@ def _write(scene: SimScene, out_dir: Path, frames: int, image_scale: float, t0: 
     }
     if scene.script is not None:
         info["session_frames"] = scene.session_frames
-    (truth_dir / "scene.json").write_text(json.dumps(info, indent=1))
+    atomicio.write_text(truth_dir / "scene.json", json.dumps(info, indent=1))
     _write_registration_truth(scene, out_dir, frames)
     _write_coil_pivot_truth(scene, truth_dir)
 
@@ -121,7 +122,7 @@ def _write_coil_pivot_truth(scene: SimScene, truth_dir: Path) -> None:
         "pivot_declared": as_list(transform_points(T_declared_coil, point)),
         "divot_world": as_list(scene.coil_pivot.divot_world),
     }
-    (truth_dir / "coil_pivot.json").write_text(json.dumps(d, indent=1))
+    atomicio.write_text(truth_dir / "coil_pivot.json", json.dumps(d, indent=1))
 
 
 def _write_registration_truth(scene: SimScene, out_dir: Path, frames: int) -> None:
@@ -136,11 +137,11 @@ def _write_registration_truth(scene: SimScene, out_dir: Path, frames: int) -> No
         }
         if scene.script is not None:
             reg["touched_head"] = {k: as_list(v) for k, v in scene.script.touched_head.items()}
-        (truth_dir / "registration.json").write_text(json.dumps(reg, indent=1))
+        atomicio.write_text(truth_dir / "registration.json", json.dumps(reg, indent=1))
     if scene.pointer_tip is not None:
         tags = [t.id for t in scene.rig.bodies["pointer"].tags]
         ptr = {"body": "pointer", "tip_pointer": as_list(scene.pointer_tip), "tag_ids": tags}
-        (truth_dir / "pointer.json").write_text(json.dumps(ptr, indent=1))
+        atomicio.write_text(truth_dir / "pointer.json", json.dumps(ptr, indent=1))
     if scene.script is not None:
         steps = scene.session_steps(frames)
-        (out_dir / "session.json").write_text(json.dumps(session_to_json(steps), indent=1))
+        atomicio.write_text(out_dir / "session.json", json.dumps(session_to_json(steps), indent=1))
