@@ -15,6 +15,14 @@ without re-serialising. A torn last line (no newline: the write the kill interru
 moved to ``session.jsonl.torn`` and cut off; any other bad line is reported (file and line
 number) and skipped, and the rest is recovered.
 
+Lost records are told, not silently taken for a shorter session: after each record is on
+disk, ``session.jsonl.last`` is overwritten in place (fsync'd) with that record's ``seq``,
+one fixed-width ASCII line ``navapp-session-last/1 seq=<20 digits> crc32=<8 hex>`` (the
+CRC-32 of the text before `` crc32=``). A journal that ends before that number (cut short,
+emptied, replaced) says on start how many records are missing, and writing continues after
+the lost numbers so the gap stays visible. The journal may be one record ahead of it (a
+kill between the two writes); a missing or damaged sidecar is said and written again.
+
 Kinds and their ``data``: ``session`` {format, created}; ``target_added`` {id, target,
 active}; ``target_renamed`` {id, name}; ``target_deleted`` {id, active}; ``target_activated``
 {id}; ``registration`` {T_head_mri, rms_mm, source, fiducials_head}; ``pulse`` {event};
@@ -55,6 +63,11 @@ from navapp.targeting import StimulationEvent, Target
 FORMAT = "navapp-session/1"
 JOURNAL = "session.jsonl"
 TORN = "session.jsonl.torn"
+LAST = "session.jsonl.last"  # the sequence number of the last record written (see Session)
+_LAST_HEAD = "navapp-session-last/1 seq="
+_LAST_SIZE = len(_LAST_HEAD) + 20 + len(" crc32=") + 8 + 1
+# Files a session folder holds besides the journal: with these and no journal, records were lost.
+_SESSION_FILES = ("rig.json", "calibrations", TORN, "targets.csv", "pulses.csv")
 _CRC_KEY = ',"crc32":"'
 _CRC_TAIL = len(_CRC_KEY) + 8 + 2  # ,"crc32":"xxxxxxxx"}
 KINDS = (
@@ -113,6 +126,23 @@ def decode_record(line: str) -> dict:
     return rec
 
 
+def encode_last(seq: int) -> bytes:
+    """The ``session.jsonl.last`` content: fixed width, so it is overwritten in place."""
+    head = f"{_LAST_HEAD}{seq:020d}"
+    return f"{head} crc32={zlib.crc32(head.encode()):08x}\n".encode()
+
+
+def decode_last(data: bytes) -> int:
+    """The sequence number of a ``session.jsonl.last``; ``ValueError`` saying what is wrong."""
+    text = data.decode("ascii", errors="replace")
+    if len(data) != _LAST_SIZE or not text.startswith(_LAST_HEAD) or " crc32=" not in text:
+        raise ValueError(f"not a navapp sequence record ({len(data)} bytes)")
+    head, crc = text.rstrip("\n").rsplit(" crc32=", 1)
+    if f"{zlib.crc32(head.encode()):08x}" != crc:
+        raise ValueError("checksum mismatch")
+    return int(head[len(_LAST_HEAD) :])
+
+
 # ---- state ------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Registration:
@@ -167,11 +197,19 @@ class SessionState:
     created_s: float | None = None
     last_seq: int = -1
     problems: list[str] = field(default_factory=list)
+    missing_records: int | None = 0  # records written but not in the journal; None: unknown
+    bad_lines: int = 0
 
     @property
     def restored(self) -> bool:
         """True when the journal held clinical data (not just a header)."""
         return bool(self.targets or self.pulses or self.registration is not None)
+
+    @property
+    def lost(self) -> bool:
+        """True when records once written are not in this state (cut off, emptied, damaged):
+        such a folder is not a fresh session, whatever is left of it."""
+        return self.missing_records != 0 or self.bad_lines > 0
 
     def apply(self, rec: dict) -> None:
         """Apply one decoded record; ``ValueError`` if it does not fit the state."""
@@ -256,26 +294,86 @@ def replay(lines: Iterable[str], where: str = JOURNAL) -> SessionState:
             rec = decode_record(line)
         except ValueError as e:
             st.problems.append(f"{where}: line {n}: {e}; skipped")
-            skipped = True
+            st.bad_lines, skipped = st.bad_lines + 1, True
             continue
         seq = rec["seq"]
         if seq <= st.last_seq:
             st.problems.append(f"{where}: line {n}: sequence {seq} after {st.last_seq}; skipped")
+            st.bad_lines += 1
             continue
         try:
             st.apply(rec)
         except (KeyError, TypeError, ValueError) as e:
             msg = f"{where}: line {n}: {rec['kind']} record does not apply ({e!s:.120}); skipped"
             st.problems.append(msg)
-            st.last_seq, skipped = seq, False
+            st.last_seq, skipped, st.bad_lines = seq, False, st.bad_lines + 1
             continue
         if seq != st.last_seq + 1 and not skipped:
+            gap = seq - st.last_seq - 1
+            st.missing_records = (st.missing_records or 0) + gap
             st.problems.append(
                 f"{where}: line {n}: sequence jumps from {st.last_seq} to {seq} "
-                "(records missing before it)"
+                f"({_records(gap)} missing before it)"
             )
         st.last_seq, skipped = seq, False
     return st
+
+
+def _records(n: int) -> str:
+    return f"{n} record{'' if n == 1 else 's'}"
+
+
+def _read_last(folder: Path) -> tuple[int | None, str | None]:
+    """The sequence number ``session.jsonl.last`` holds (None if it has none) and a line
+    saying why it is unusable, if it is there but cannot be read."""
+    path = folder / LAST
+    try:
+        return decode_last(path.read_bytes()), None
+    except FileNotFoundError:
+        return None, None
+    except OSError as e:
+        return None, f"{path}: cannot read ({e.strerror})"
+    except ValueError as e:
+        return None, f"{path}: damaged ({e})"
+
+
+def account_for_lost_records(st: SessionState, folder: Path) -> int | None:
+    """Compare the journal with ``session.jsonl.last`` and say (in ``st.problems``) how many
+    records are missing at its end; sets ``st.missing_records`` and returns the last
+    sequence number written (None when unknown), after which a writer continues."""
+    journal = folder / JOURNAL
+    last, unusable = _read_last(folder)
+    if unusable is not None:
+        st.problems.append(f"{unusable}; cannot tell whether records are missing at the end")
+    if last is not None and last > st.last_seq:
+        missing = last - st.last_seq
+        st.missing_records = (st.missing_records or 0) + missing
+        ends = "is empty" if st.last_seq < 0 else f"ends at sequence {st.last_seq}"
+        if not journal.exists():
+            ends = "is missing"
+        st.problems.append(
+            f"{journal}: {_records(missing)} missing at the end: the journal {ends}, {LAST} "
+            f"says {last} was written (the file was cut short or replaced)"
+        )
+    elif last is not None and last < st.last_seq - 1:
+        st.problems.append(
+            f"{folder / LAST}: says sequence {last} but {JOURNAL} reaches {st.last_seq} "
+            "(an older copy); rewritten"
+        )
+    elif last is None and st.last_seq >= 0 and unusable is None:
+        st.problems.append(
+            f"{folder / LAST}: missing; cannot tell whether records are missing at the end of "
+            f"{JOURNAL}"
+        )
+    if last is None and st.last_seq < 0:
+        held = [n for n in _SESSION_FILES if (folder / n).exists()]
+        if held:
+            st.missing_records = None
+            st.problems.append(
+                f"{journal}: {'empty' if journal.exists() else 'missing'} but the folder holds "
+                f"{', '.join(held)}: its records are lost (how many is unknown)"
+            )
+    return last
 
 
 class Session:
@@ -290,6 +388,7 @@ class Session:
         self._clock = clock
         self._lock = threading.Lock()
         self._file: io.TextIOWrapper | None = None
+        self._last_fd: int | None = None
         if self.folder is None:
             self.state = SessionState()
             self._append("session", {"format": FORMAT, "created": _iso(self._clock())})
@@ -306,12 +405,17 @@ class Session:
             raise SessionError(f"{path}: cannot read ({e.strerror})") from None
         if torn:
             self.state.problems.append(torn)
+        last = account_for_lost_records(self.state, self.folder)
+        if last is not None and last > self.state.last_seq:
+            self.state.last_seq = last  # numbering goes on after the lost records: the gap stays
         new = not path.exists()
         try:
             self._file = open(path, "a", encoding="utf-8", newline="\n")  # noqa: SIM115
         except OSError as e:
             raise SessionError(f"{path}: cannot open for writing ({e.strerror})") from None
-        if new:
+        rewrite = last != self.state.last_seq
+        self._open_last(rewrite)
+        if new or rewrite:
             atomicio.fsync_dir(self.folder)
         if self.state.created_s is None:
             self._append("session", {"format": FORMAT, "created": _iso(self._clock())})
@@ -319,6 +423,30 @@ class Session:
     @property
     def path(self) -> Path | None:
         return None if self.folder is None else self.folder / JOURNAL
+
+    def _open_last(self, rewrite: bool) -> None:
+        """Open ``session.jsonl.last`` to keep it at the last sequence number written, so a
+        journal cut short or emptied later is told apart from a fresh one; ``rewrite`` brings
+        a missing, damaged or stale one up to date now. A sidecar that cannot be written is
+        said once (the journal still works)."""
+        path = self.folder / LAST
+        try:
+            self._last_fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+            if rewrite and self.state.last_seq >= 0:
+                self._write_last()
+        except OSError as e:
+            self._drop_last(f"{path}: cannot write ({e.strerror}); lost records will not be told")
+
+    def _write_last(self) -> None:
+        os.lseek(self._last_fd, 0, os.SEEK_SET)  # overwritten in place: one short write
+        os.write(self._last_fd, encode_last(self.state.last_seq))
+        os.fsync(self._last_fd)
+
+    def _drop_last(self, problem: str) -> None:
+        self.state.problems.append(problem)
+        if self._last_fd is not None:
+            os.close(self._last_fd)
+            self._last_fd = None
 
     @staticmethod
     def _cut_torn_tail(path: Path) -> str | None:
@@ -351,6 +479,9 @@ class Session:
             if self._file is not None:
                 self._file.close()
                 self._file = None
+            if self._last_fd is not None:
+                os.close(self._last_fd)
+                self._last_fd = None
 
     def _append(self, kind: str, data: dict) -> dict:
         with self._lock:
@@ -365,6 +496,12 @@ class Session:
                     raise SessionError(f"{self.path}: cannot write ({e.strerror})") from None
             self.state.apply(rec)
             self.state.last_seq = rec["seq"]
+            if self._last_fd is not None:  # after the record is on disk: never ahead of it
+                try:
+                    self._write_last()
+                except OSError as e:
+                    path = self.folder / LAST
+                    self._drop_last(f"{path}: cannot write ({e.strerror}); lost records not told")
             return rec
 
     # ---- the changes ----------------------------------------------------------------------
@@ -458,6 +595,10 @@ def open_session(folder: str | Path) -> SessionState:
     path = Path(folder) / JOURNAL
     try:
         text = path.read_text(encoding="utf-8", errors="replace")
+    except FileNotFoundError:
+        if not (Path(folder) / LAST).exists():  # not a session folder at all
+            raise SessionError(f"{path}: cannot read (No such file or directory)") from None
+        text = ""  # a session folder whose journal is gone: say how many records it had
     except OSError as e:
         raise SessionError(f"{path}: cannot read ({e.strerror})") from None
     lines = text.split("\n")
@@ -466,6 +607,7 @@ def open_session(folder: str | Path) -> SessionState:
         st.problems.append(
             f"{path}: line {len(lines)}: torn last record ({len(lines[-1])} bytes); ignored"
         )
+    account_for_lost_records(st, Path(folder))
     return st
 
 

@@ -53,7 +53,10 @@ def demo_app(
         T_head_mri=icp.T_head_mri,
         session_dir=session_dir or tempfile.mkdtemp(prefix="navapp-session-"),
     )
-    if not app.session.state.restored:  # a restarted session keeps what it had
+    st = app.session.state
+    # A restarted session keeps what it had; one whose records were cut off or emptied is
+    # not a fresh folder to seed.
+    if not (st.restored or st.lost):
         app.registration.fiducials_head = dict(fids)
         app.set_registration(icp.T_head_mri, icp.rms_mm, "simulated pointer (done)")
         # The targets the simulated operator holds the coil on, with its axis and handle.
