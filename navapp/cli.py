@@ -1,7 +1,8 @@
 """`navapp demo | run | simulate | track | bench`: the command line.
 
-Errors a user can fix (a bad rig.json, a missing folder) print one line naming
-the file and field, and exit with status 2; no traceback.
+Errors a user can fix (a bad rig.json, a missing folder, an output that cannot be
+written) print one line naming the file and field, and exit with status 2; no traceback.
+``main`` is the one place that catches them, for every command.
 """
 
 from __future__ import annotations
@@ -16,13 +17,33 @@ import tempfile
 from pathlib import Path
 
 from navapp import atomicio
+from navapp.anatomy.digitize import SessionError as DigitizationLogError
 from navapp.anatomy.errors import AnatomyError
+from navapp.calibration.boards import BoardError
 from navapp.calibration.extrinsics import ExtrinsicsError
-from navapp.cameras.recording import RecordingError
+from navapp.calibration.intrinsics import CalibrationError
+from navapp.calibration.pivot import PivotError
+from navapp.cameras.recording import FrameError, RecordingError
 from navapp.config import RigError
 from navapp.navigation import RegistrationFileError
+from navapp.printkit import PrintError
 from navapp.session import SessionError
 
+# The errors a user can fix; their message names the file (and field) at fault.
+USER_ERRORS = (
+    AnatomyError,
+    BoardError,
+    CalibrationError,
+    DigitizationLogError,
+    ExtrinsicsError,
+    FrameError,
+    PivotError,
+    PrintError,
+    RecordingError,
+    RegistrationFileError,
+    RigError,
+    SessionError,
+)
 PRESETS = ("paper", "static", "hard", "noextrinsics", "registration", "coilpivot", "coilhandle")
 
 
@@ -38,6 +59,7 @@ def _cmd_track(args: argparse.Namespace) -> int:
     from navapp.navigation import Navigator, load_registration
     from navapp.offline import prepare_rig, track_to_file
 
+    atomicio.check_writable(args.out)  # before minutes of tracking, not after
     T_head_mri = load_registration(args.registration) if args.registration else None
     anatomy = None
     if not args.no_anatomy:
@@ -67,6 +89,8 @@ def _cmd_track(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from navapp.bench import run_tracking_bench
 
+    if args.json:
+        atomicio.check_writable(args.json)
     out = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="navapp-bench-"))
     report = run_tracking_bench(
         out,
@@ -220,18 +244,21 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (
-        RigError,
-        RecordingError,
-        RegistrationFileError,
-        AnatomyError,
-        ExtrinsicsError,
-        SessionError,
-    ) as e:
+    except USER_ERRORS as e:
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # a file or folder that cannot be read or written, a port in use
+        print(f"error: {os_error_line(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130
+
+
+def os_error_line(e: OSError) -> str:
+    """``<file>: <reason>`` (a WriteError already reads so), or the error's own text."""
+    if isinstance(e, atomicio.WriteError) or e.filename is None:
+        return str(e)
+    return f"{e.filename}: {e.strerror or e}"
 
 
 if __name__ == "__main__":

@@ -4,7 +4,8 @@
 The IO shell around ``navapp.calibration`` and ``navapp.printkit``: reads image folders,
 videos and recordings, writes files, prints figures. Errors a user can fix (no board in the
 images, a board of another size, a calibration of another resolution, a tag that does not
-fit the page) print one line naming the file and exit with status 2.
+fit the page) print one line naming the file and exit with status 2 (``navapp.cli.main``
+catches them). Outputs are checked before the work starts, and written atomically.
 """
 
 from __future__ import annotations
@@ -13,15 +14,15 @@ import argparse
 import json
 import sys
 import time
-from collections.abc import Callable, Collection, Iterator
+from collections.abc import Collection, Iterator
 from dataclasses import replace
 from pathlib import Path
 
 import cv2
 
-from navapp.calibration.boards import BOARD_KINDS, BoardError, BoardSpec, print_board
+from navapp.atomicio import check_writable
+from navapp.calibration.boards import BOARD_KINDS, BoardSpec, print_board
 from navapp.calibration.extrinsics import (
-    ExtrinsicsError,
     calibration_record,
     check_extrinsics,
     collect_detections,
@@ -38,9 +39,9 @@ from navapp.calibration.intrinsics import (
     save_calibration,
 )
 from navapp.calibration.layout import coil_centre_from_pivot, estimate_layout
-from navapp.cameras.recording import Recording, RecordingError
+from navapp.cameras.recording import Recording
 from navapp.config import Rig, RigError, load_rig, save_rig
-from navapp.printkit import DEFAULT_DPI, PAGE_SIZES_MM, PrintError, parse_ids, print_tags
+from navapp.printkit import DEFAULT_DPI, PAGE_SIZES_MM, parse_ids, print_tags
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp")
 VIDEO_FRAMES_EXAMINED = 300  # a video is subsampled to about this many frames by default
@@ -181,29 +182,6 @@ def open_source(sources: list[str], every: int = 0) -> FrameSource:
 # ---------------------------------------------------------------- commands
 
 
-def _guarded(fn: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
-    """Turn the errors a user can fix into one line on stderr and exit status 2."""
-
-    def run(args: argparse.Namespace) -> int:
-        try:
-            return fn(args)
-        except (
-            CalibrationError,
-            BoardError,
-            PrintError,
-            RigError,
-            ExtrinsicsError,
-            RecordingError,
-        ) as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
-        except OSError as e:
-            print(f"error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
-            return 2
-
-    return run
-
-
 def _board_spec(args: argparse.Namespace) -> BoardSpec:
     return BoardSpec(
         kind=args.board,
@@ -260,6 +238,7 @@ def _cmd_intrinsics(args: argparse.Namespace) -> int:
 
 def _cmd_apply(args: argparse.Namespace) -> int:
     rig = load_rig(args.rig)
+    check_writable(args.out or args.rig)
     if args.camera not in rig.camera_names:
         raise RigError(
             f"{args.rig}: no camera {args.camera!r} (cameras: {', '.join(rig.camera_names)})"
@@ -297,6 +276,8 @@ def _cmd_print_board(args: argparse.Namespace) -> int:
 
 def _open_recording(args: argparse.Namespace) -> tuple[Recording, Rig]:
     """The recording and the rig to calibrate: ``--rig`` if given, else the recording's."""
+    if args.out:
+        check_writable(args.out)
     rec = Recording.open(args.recording)
     return rec, load_rig(args.rig) if args.rig else rec.rig
 
@@ -364,6 +345,7 @@ def _used(used: int, tracked: int) -> str:
 
 
 def _cmd_coil_centre(args: argparse.Namespace) -> int:
+    check_writable(args.out)
     rig = load_rig(args.rig)
     if args.body not in rig.bodies:
         raise RigError(f"{args.rig}: no body {args.body!r} (bodies: {', '.join(rig.bodies)})")
@@ -486,14 +468,14 @@ def add_calibrate_parser(subparsers: argparse._SubParsersAction) -> argparse._Su
     i.add_argument("--fix-k3", action="store_true", help="CALIB_FIX_K3")
     i.add_argument("--fix-principal-point", action="store_true", help="CALIB_FIX_PRINCIPAL_POINT")
     i.add_argument("--rig-camera", metavar="NAME", help="also print a rig.json camera entry")
-    i.set_defaults(func=_guarded(_cmd_intrinsics))
+    i.set_defaults(func=_cmd_intrinsics)
 
     a = csub.add_parser("apply", help="put a calibration file's K and dist into a rig.json camera")
     a.add_argument("calibration", help="calibration file (.yml, .yaml, .json, .xml)")
     a.add_argument("--rig", required=True, help="rig.json to update")
     a.add_argument("--camera", required=True, help="camera name in the rig")
     a.add_argument("--out", help="write the updated rig here (default: overwrite --rig)")
-    a.set_defaults(func=_guarded(_cmd_apply))
+    a.set_defaults(func=_cmd_apply)
 
     def recording_parser(name: str, help: str) -> argparse.ArgumentParser:
         p = csub.add_parser(name, help=help)
@@ -509,7 +491,7 @@ def add_calibrate_parser(subparsers: argparse._SubParsersAction) -> argparse._Su
 
     e = recording_parser("extrinsics", "camera poses from the tags seen by several cameras")
     e.add_argument("--out", required=True, help="rig.json to write (with the residual)")
-    e.set_defaults(func=_guarded(_cmd_extrinsics))
+    e.set_defaults(func=_cmd_extrinsics)
 
     lay = recording_parser(
         "layout", "learn where a body's tags sit (and the camera poses, if the rig has none)"
@@ -521,7 +503,7 @@ def add_calibrate_parser(subparsers: argparse._SubParsersAction) -> argparse._Su
         help="tag that keeps its T_body_tag and so fixes the body frame (default: the first)",
     )
     lay.add_argument("--out", required=True, help="rig.json to write")
-    lay.set_defaults(func=_guarded(_cmd_layout))
+    lay.set_defaults(func=_cmd_layout)
 
     cc = csub.add_parser(
         "coil-centre",
@@ -535,13 +517,13 @@ def add_calibrate_parser(subparsers: argparse._SubParsersAction) -> argparse._Su
         "--handle", help="recording pivoting on a mark along the handle: sets +x towards it"
     )
     cc.add_argument("--out", required=True, help="rig.json to write")
-    cc.set_defaults(func=_guarded(_cmd_coil_centre))
+    cc.set_defaults(func=_cmd_coil_centre)
 
     ch = recording_parser("check", "has a camera moved since calibration? (exit 1 if so)")
     ch.add_argument(
         "--out", help="write the rig with the moved cameras re-estimated (the others kept)"
     )
-    ch.set_defaults(func=_guarded(_cmd_check))
+    ch.set_defaults(func=_cmd_check)
     return csub
 
 
@@ -560,7 +542,7 @@ def add_print_parser(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--dpi", type=float, default=DEFAULT_DPI, help="PNG resolution")
     t.add_argument("--page", choices=tuple(PAGE_SIZES_MM), default="a4")
     t.add_argument("--no-labels", action="store_true", help="no id under each tag")
-    t.set_defaults(func=_guarded(_cmd_print_tags))
+    t.set_defaults(func=_cmd_print_tags)
 
     b = subparsers.add_parser("print-board", help="a calibration board PDF/PNG at true size")
     _add_board_args(b)
@@ -569,4 +551,4 @@ def add_print_parser(subparsers: argparse._SubParsersAction) -> None:
     b.add_argument(
         "--page", choices=pages, default="a4", help="paper size; fit = just the board (print shops)"
     )
-    b.set_defaults(func=_guarded(_cmd_print_board))
+    b.set_defaults(func=_cmd_print_board)

@@ -11,7 +11,6 @@ registration in place.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -45,48 +44,41 @@ def _tip_from(path: str) -> np.ndarray:
 
 
 def _cmd_register(args: argparse.Namespace) -> int:
-    from navapp.anatomy import Anatomy, AnatomyError
-    from navapp.cameras.recording import Recording, RecordingError
-    from navapp.config import RigError
+    """Errors a user can fix are caught by ``navapp.cli.main`` (one line, status 2)."""
+    from navapp.anatomy import Anatomy
+    from navapp.atomicio import check_writable
+    from navapp.cameras.recording import Recording
     from navapp.offline import iter_track, prepare_rig
 
-    try:
-        rec = Recording.open(args.rec)
-        steps = load_session(args.session or Path(args.rec) / "session.json")
-        tool = args.pointer
-        if tool == "auto":
-            tool = "pointer" if "pointer" in rec.rig.bodies else COIL
-            if tool == COIL:
-                print("rig.json has no 'pointer' body: digitizing with the coil's centre")
-        if tool not in rec.rig.bodies:
-            raise SessionError(
-                f"{Path(args.rec) / 'rig.json'}: bodies: no {tool!r} "
-                f"(bodies: {', '.join(rec.rig.bodies)})"
-            )
-        tip = _tip_from(args.tip_from) if args.tip_from else None
-        t0 = time.perf_counter()
-        if args.poses:
-            poses = poses_from_jsonl(args.poses)
-        else:
-            wanted = {f for s in steps if s.kind in DIGITIZATION_KINDS for f in s.frames}
-            sub = replace(rec, frames=[fr for fr in rec.frames if fr.index in wanted])
-            if not sub.frames:
-                raise SessionError(f"{args.rec}: no recorded frame lies in a digitization step")
-            rig = prepare_rig(args.rec, args.detector)
-            poses = poses_from_results(iter_track(sub, rig, detector=args.detector))
-        t1 = time.perf_counter()
-        anatomy = Anatomy.load_template()
-        result = register_session(
-            poses, steps, anatomy, tool=tool, scaling=args.scaling, tip_tool=tip
+    check_writable(args.out)  # before the tracking, not after
+    rec = Recording.open(args.rec)
+    steps = load_session(args.session or Path(args.rec) / "session.json")
+    tool = args.pointer
+    if tool == "auto":
+        tool = "pointer" if "pointer" in rec.rig.bodies else COIL
+        if tool == COIL:
+            print("rig.json has no 'pointer' body: digitizing with the coil's centre")
+    if tool not in rec.rig.bodies:
+        raise SessionError(
+            f"{Path(args.rec) / 'rig.json'}: bodies: no {tool!r} "
+            f"(bodies: {', '.join(rec.rig.bodies)})"
         )
-        t2 = time.perf_counter()
-        result.write(args.out)
-    except (SessionError, AnatomyError, RecordingError, RigError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except OSError as e:
-        print(f"error: {args.out}: cannot write ({e.strerror})", file=sys.stderr)
-        return 2
+    tip = _tip_from(args.tip_from) if args.tip_from else None
+    t0 = time.perf_counter()
+    if args.poses:
+        poses = poses_from_jsonl(args.poses)
+    else:
+        wanted = {f for s in steps if s.kind in DIGITIZATION_KINDS for f in s.frames}
+        sub = replace(rec, frames=[fr for fr in rec.frames if fr.index in wanted])
+        if not sub.frames:
+            raise SessionError(f"{args.rec}: no recorded frame lies in a digitization step")
+        rig = prepare_rig(args.rec, args.detector)
+        poses = poses_from_results(iter_track(sub, rig, detector=args.detector))
+    t1 = time.perf_counter()
+    anatomy = Anatomy.load_template()
+    result = register_session(poses, steps, anatomy, tool=tool, scaling=args.scaling, tip_tool=tip)
+    t2 = time.perf_counter()
+    result.write(args.out)
     for line in result.summary_lines():
         print(line)
     print(

@@ -393,7 +393,12 @@ class Session:
             self.state = SessionState()
             self._append("session", {"format": FORMAT, "created": _iso(self._clock())})
             return
-        self.folder.mkdir(parents=True, exist_ok=True)
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise SessionError(
+                f"{self.folder}: cannot be the session folder ({e.strerror})"
+            ) from None
         path = self.folder / JOURNAL
         torn = self._cut_torn_tail(path)
         try:

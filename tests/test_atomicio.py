@@ -110,7 +110,7 @@ def test_rig_written_over_its_own_input_survives_a_failed_write(tmp_path: Path) 
     args = ["-m", "navapp.cli", "calibrate", "apply", str(calib), "--rig", str(rig)]
     done = run_limited([*args, "--camera", "cam0"], Path.cwd())
     assert done.returncode == 2, done.stderr
-    assert done.stderr.count("\n") == 1 and f"error: {rig}: " in done.stderr
+    assert done.stderr == f"error: {rig}: cannot write (File too large)\n"
     assert rig.read_bytes() == before and no_temp_files(tmp_path)
     done = subprocess.run(
         [sys.executable, *args, "--camera", "cam0"], capture_output=True, text=True, timeout=120

@@ -47,12 +47,16 @@ def demo_app(
     source.start()
     anatomy = Anatomy.load_template()
     icp, fids = simulated_registration(source.scene, anatomy)
-    app = NavApp(
-        source,
-        anatomy,
-        T_head_mri=icp.T_head_mri,
-        session_dir=session_dir or tempfile.mkdtemp(prefix="navapp-session-"),
-    )
+    try:
+        app = NavApp(
+            source,
+            anatomy,
+            T_head_mri=icp.T_head_mri,
+            session_dir=session_dir or tempfile.mkdtemp(prefix="navapp-session-"),
+        )
+    except BaseException:  # a session folder that cannot be used: stop the renderer too
+        source.close()
+        raise
     st = app.session.state
     # A restarted session keeps what it had; one whose records were cut off or emptied is
     # not a fresh folder to seed.
@@ -153,41 +157,95 @@ def run_demo(
     return 0
 
 
+_REQUIRED = object()
+
+
+def _site_field(table: dict, key: str, kinds: Any, what: str, where: str, default: Any = _REQUIRED):
+    """``table[key]`` if it is of ``kinds`` (never a bool for a number); otherwise a
+    ``RigError`` naming ``<where><key>`` (``where``: ``"site.toml: cameras[0]."``)."""
+    from navapp.config import RigError
+
+    if key not in table:
+        if default is _REQUIRED:
+            raise RigError(f"{where}{key}: missing ({what})")
+        return default
+    value = table[key]
+    if not isinstance(value, kinds) or (isinstance(value, bool) and bool not in kinds):
+        raise RigError(f"{where}{key}: expected {what}, got {value!r:.40}")
+    return value
+
+
+def _site_tables(data: dict, key: str, path: Path) -> list[dict]:
+    """``[[key]]`` entries of site.toml, each checked to be a table."""
+    from navapp.config import RigError
+
+    entries = data.get(key, [])
+    if not isinstance(entries, list):
+        raise RigError(f"{path}: {key}: expected [[{key}]] tables, got {entries!r:.40}")
+    for i, entry in enumerate(entries):
+        if not isinstance(entry, dict):
+            raise RigError(f"{path}: {key}[{i}]: expected a table, got {entry!r:.40}")
+    return entries
+
+
+def _site_table_field(data: dict, table: str, key: str, path: Path) -> str | None:
+    """``[table] key = "..."`` of site.toml (a path), or None when the table is absent."""
+    from navapp.config import RigError
+
+    section = data.get(table)
+    if section is None:
+        return None
+    if not isinstance(section, dict):
+        raise RigError(f"{path}: {table}: expected a [{table}] table, got {section!r:.40}")
+    return _site_field(section, key, str, "a path", f"{path}: {table}.", None)
+
+
+def _webcam_spec(c: dict, i: int, rig: Any, where: str) -> Any:
+    """One ``[[cameras]]`` entry as a ``WebcamSpec``; each field checked for its type."""
+    from navapp.cameras.webcam import WebcamSpec
+    from navapp.config import RigError
+
+    name = _site_field(c, "name", str, "a camera name of the rig", where)
+    try:
+        model = rig.camera(name)
+    except KeyError:
+        raise RigError(f"{where}name: {name!r} is not a camera of the rig") from None
+    size = {}
+    for key, default in (("width", model.width), ("height", model.height)):
+        size[key] = _site_field(c, key, int, "a whole number of pixels", where, default)
+        if size[key] <= 0:
+            raise RigError(f"{where}{key}: expected a positive number of pixels, got {size[key]}")
+    fps = _site_field(c, "fps", (int, float), "frames per second", where, 30.0)
+    if not 0 < fps < 1000:
+        raise RigError(f"{where}fps: expected frames per second (0..1000), got {fps}")
+    device = _site_field(c, "device", (int, str), "a camera index or a device path", where, i)
+    fourcc = _site_field(c, "fourcc", str, 'a four-letter code such as "MJPG"', where, "MJPG")
+    return WebcamSpec(model.name, device, size["width"], size["height"], float(fps), fourcc or None)
+
+
 def load_site(path: Path) -> tuple[Any, list, dict]:
     """``site.toml``: ``rig = "rig.json"``, ``[[cameras]]`` (name, device, width, height,
     fps, fourcc), optional ``[session] dir``, ``[registration] file`` and ``[[devices]]``
-    (name, calibration: a browser camera's calibration file)."""
+    (name, calibration: a browser camera's calibration file). A field of the wrong type is
+    a ``RigError`` naming the file and field."""
     import tomllib
 
-    from navapp.cameras.webcam import WebcamSpec
     from navapp.config import RigError, load_rig
 
     try:
         data = tomllib.loads(path.read_text())
     except OSError as e:
         raise RigError(f"{path}: cannot read ({e.strerror})") from None
+    except UnicodeDecodeError:
+        raise RigError(f"{path}: not valid TOML (not UTF-8 text)") from None
     except tomllib.TOMLDecodeError as e:
         raise RigError(f"{path}: not valid TOML ({e})") from None
-    if "rig" not in data:
-        raise RigError(f"{path}: rig: missing (the path of rig.json)")
-    rig = load_rig(path.parent / str(data["rig"]))
-    specs = []
-    for i, c in enumerate(data.get("cameras", [])):
-        where = f"{path}: cameras[{i}]"
-        try:
-            model = rig.camera(str(c["name"]))
-        except KeyError:
-            raise RigError(f"{where}.name: not a camera of the rig") from None
-        specs.append(
-            WebcamSpec(
-                model.name,
-                c.get("device", i),
-                int(c.get("width", model.width)),
-                int(c.get("height", model.height)),
-                float(c.get("fps", 30.0)),
-                c.get("fourcc", "MJPG") or None,
-            )
-        )
+    rig_file = _site_field(data, "rig", str, "the path of rig.json", f"{path}: ")
+    rig = load_rig(path.parent / rig_file)
+    specs = [
+        _webcam_spec(c, i, rig, f"{path}: cameras[{i}].")
+        for i, c in enumerate(_site_tables(data, "cameras", path))
+    ]
     if not specs:
         raise RigError(f"{path}: cameras: at least one [[cameras]] entry is needed")
     return rig, specs, data
@@ -207,18 +265,19 @@ def run_site(
     from navapp.navigation import load_registration
 
     rig, specs, data = load_site(config)
-    reg = data.get("registration", {}).get("file")
+    reg = _site_table_field(data, "registration", "file", config)
     T_head_mri = load_registration(config.parent / reg) if reg else None
-    session = data.get("session", {}).get("dir")
+    session = _site_table_field(data, "session", "dir", config)
     devices = {}
-    for i, d in enumerate(data.get("devices", [])):
-        if not isinstance(d, dict) or "name" not in d or "calibration" not in d:
-            raise RigError(f"{config}: devices[{i}]: expected name and calibration")
-        devices[str(d["name"])] = str(config.parent / str(d["calibration"]))
+    for i, d in enumerate(_site_tables(data, "devices", config)):
+        where = f"{config}: devices[{i}]."
+        name = _site_field(d, "name", str, "the browser camera's name", where)
+        calibration = _site_field(d, "calibration", str, "a calibration file", where)
+        devices[name] = str(config.parent / calibration)
         try:  # fail here, with the file named, rather than when the server starts
-            load_intrinsics(devices[str(d["name"])])
+            load_intrinsics(devices[name])
         except CalibrationError as e:
-            raise RigError(f"{config}: devices[{i}].calibration: {e}") from None
+            raise RigError(f"{where}calibration: {e}") from None
     # The session folder keeps copies of the calibration (and registration) files named here.
     rig_files = [*devices.values(), *([config.parent / reg] if reg else [])]
     app = NavApp(
