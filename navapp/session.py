@@ -49,7 +49,7 @@ from typing import Any
 import numpy as np
 
 from navapp.geometry import quat_wxyz_from_R, transform_points
-from navapp.targeting import StimulationEvent, Target
+from navapp.targeting import StimulationEvent, Target, text_problem
 
 FORMAT = "navapp-session/1"
 JOURNAL = "session.jsonl"
@@ -540,15 +540,36 @@ def _q(q: np.ndarray | None) -> list[float | None]:
     return [None] * 4 if q is None else [round(float(x), 6) for x in q]
 
 
+FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
+
+
+def csv_text_cell(text: str) -> str:
+    """A text cell a spreadsheet shows as text, never runs as a formula: one that starts
+    with ``= + - @`` (after any quotes) gets a leading ``'``, which ``csv_text_value``
+    removes again (numbers are written as numbers, so ``-12.5`` stays a number)."""
+    return "'" + text if text.lstrip("'").startswith(FORMULA_START) else text
+
+
+def csv_text_value(cell: str) -> str:
+    """The text a ``csv_text_cell`` was made from."""
+    return cell[1:] if cell.startswith("'") and cell.lstrip("'").startswith(FORMULA_START) else cell
+
+
+def _csv_cell(v: Any) -> Any:
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return int(v)
+    return csv_text_cell(v) if isinstance(v, str) else v
+
+
 def rows_csv(rows: list[dict], header: list[str]) -> str:
-    """CSV text; ``None`` is an empty cell, booleans are 1/0."""
+    """CSV text; ``None`` is an empty cell, booleans are 1/0, text cells never formulas."""
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=header, lineterminator="\n")
     w.writeheader()
     for r in rows:
-        w.writerow(
-            {k: ("" if v is None else int(v) if isinstance(v, bool) else v) for k, v in r.items()}
-        )
+        w.writerow({k: _csv_cell(v) for k, v in r.items()})
     return buf.getvalue()
 
 
@@ -625,18 +646,52 @@ PULSE_COLUMNS = [
 
 
 # ---- import -----------------------------------------------------------------------------
+def _csv_rows(
+    reader: csv.DictReader, where: str, lines: list[str], cols: list[str]
+) -> Iterable[dict]:
+    """The reader's rows; a cell over the csv module's size limit is one line naming it."""
+    it = iter(reader)
+    while True:
+        try:
+            row = next(it)
+        except StopIteration:
+            return
+        except csv.Error as e:
+            raise TargetImportError(_csv_error(e, reader.line_num, where, lines, cols)) from None
+        yield row
+
+
+def _csv_error(e: csv.Error, n: int, where: str, lines: list[str], cols: list[str]) -> str:
+    limit = csv.field_size_limit()
+    if "field limit" not in str(e):
+        return f"{where}: line {n}: not CSV ({e})"
+    cells = lines[n - 1].split(",") if 0 < n <= len(lines) else []
+    i = next((i for i, c in enumerate(cells) if len(c) > limit), None)
+    col = f", column {cols[i]}" if i is not None and i < len(cols) else ""
+    return f"{where}: line {n}{col}: a cell longer than {limit} characters"
+
+
 def read_targets_csv(
     text: str,
     where: str = "targets.csv",
     complete: Callable[[str, np.ndarray], Target] | None = None,
+    check: Callable[[np.ndarray], str | None] | None = None,
+    max_rows: int | None = None,
 ) -> list[Target]:
     """Targets from CSV: ``name`` and ``point_mri_{x,y,z}_mm`` are required (MRI frame, mm);
     ``entry_mri_*_mm``, ``axis_mri_*``, ``handle_mri_*``, ``normal_mri_*`` and ``source``
     are optional (all of the orientation or none). Without them, ``complete(name, point_m)``
-    makes the target (entry, axis and handle from the anatomy). Errors name line and column.
+    makes the target (entry, axis and handle from the anatomy). ``check(point_m)`` says why
+    a point is implausible (or None). Errors name line and column.
     """
-    reader = csv.DictReader(io.StringIO(text.lstrip("\ufeff")))
-    cols = [c.strip() for c in (reader.fieldnames or [])]
+    text = text.lstrip("\ufeff")
+    lines = text.splitlines()
+    reader = csv.DictReader(io.StringIO(text))
+    try:
+        header = reader.fieldnames
+    except csv.Error as e:
+        raise TargetImportError(_csv_error(e, reader.line_num, where, lines, [])) from None
+    cols = [c.strip() for c in (header or [])]
     if not cols:
         raise TargetImportError(f"{where}: empty file (expected a header line)")
     reader.fieldnames = cols
@@ -658,7 +713,7 @@ def read_targets_csv(
             f"{where}: line 1: no orientation columns and no anatomy to derive them from"
         )
     out = []
-    for row in reader:
+    for row in _csv_rows(reader, where, lines, cols):
         n = reader.line_num
 
         def num(c: str, row: dict = row, n: int = n) -> float:
@@ -675,9 +730,17 @@ def read_targets_csv(
 
         if not any((v or "").strip() for v in row.values() if isinstance(v, str)):
             continue
-        name = (row.get("name") or "").strip()
+        if max_rows is not None and len(out) >= max_rows:
+            raise TargetImportError(f"{where}: line {n}: more than {max_rows} targets in one file")
+        name = csv_text_value((row.get("name") or "").strip())
         if not name:
             raise TargetImportError(f"{where}: line {n}, column name: empty")
+        for problem in (
+            text_problem(name, "name"),
+            text_problem(row.get("source") or "", "source"),
+        ):
+            if problem:
+                raise TargetImportError(f"{where}: line {n}, column {problem}")
         vec = {
             k: np.array(
                 [
@@ -688,6 +751,9 @@ def read_targets_csv(
             for k in (TARGET_VECTORS if has else TARGET_VECTORS[:1])
         }
         point = vec["point_mri"] * 1e-3
+        problem = check(point) if check is not None else None
+        if problem:
+            raise TargetImportError(f"{where}: line {n}, columns point_mri_x..z_mm: {problem}")
         if not has:
             try:
                 out.append(complete(name, point))  # type: ignore[misc]
@@ -703,7 +769,7 @@ def read_targets_csv(
                     f"length {norm:.3g}"
                 )
             dirs[k] = vec[k] / norm
-        source = (row.get("source") or "").strip() or "import"
+        source = csv_text_value((row.get("source") or "").strip()) or "import"
         out.append(
             Target(
                 name,

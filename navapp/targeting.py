@@ -23,6 +23,7 @@ exponential, which is all the linear propagation uses.
 from __future__ import annotations
 
 import math
+import unicodedata
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Literal
 
@@ -353,6 +354,64 @@ def target_from_cortex_point(
         p = near.point[0]
     entry = anatomy.scalp_index.nearest(p[None, :]).point[0]
     return _make_target(anatomy, name, p, normal, entry, handle_angle_deg, source)
+
+
+MAX_TARGET_OFFSET_MM = 15.0  # a target point farther from the cortex is a mistake (units, frame)
+FAR_M = 1e3  # beyond this, a point's distance to the cortex is its distance from the origin
+MAX_NAME_CHARS = 64
+_CONTROL = {"Cc", "Cf", "Cs", "Zl", "Zp"}  # controls, bidi/zero-width, surrogates, separators
+
+
+def cortex_distance_m(anatomy: Anatomy, point_mri: np.ndarray) -> float:
+    """Distance (m) from a point (MRI frame) to the cortex; finite for any finite point
+    (a far point is measured from the origin: the head is small beside the distance)."""
+    p = np.asarray(point_mri, dtype=float).reshape(3)
+    r = float(np.max(np.abs(p)))
+    if r > FAR_M:
+        return r * float(np.linalg.norm(p / r))
+    return float(anatomy.cortex_index.nearest(p[None, :]).distance[0])
+
+
+def _metres_text(d: float) -> str:
+    if not math.isfinite(d):
+        return "farther than 1e308 m"
+    return f"{d:.3g} m" if d >= 1.0 else f"{d * 1e3:.1f} mm"
+
+
+def cortex_offset_problem(
+    anatomy: Anatomy,
+    point_mri: np.ndarray,
+    max_offset_mm: float,
+    field: str = "point_mri",
+    unit_m: float = 1.0,
+) -> str | None:
+    """Why a target point is implausible, naming the likely mistake, or None.
+
+    A point more than ``max_offset_mm`` from the cortex would be moved far to the nearest
+    cortex point: mistaken units or frame, not a target. ``unit_m`` is the unit the user
+    wrote the coordinates in (1: metres, 1e-3: millimetres), to recognise the other unit."""
+    d = cortex_distance_m(anatomy, point_mri)
+    if d * 1e3 <= max_offset_mm:
+        return None
+    given = float(np.max(np.abs(np.asarray(point_mri, float)))) / unit_m
+    if unit_m == 1.0 and given > 1.0:  # metres expected, millimetre-sized numbers
+        hint = "coordinates are in metres"
+    elif unit_m != 1.0 and given < 1.0:  # millimetres expected, metre-sized numbers
+        hint = "coordinates are in millimetres"
+    else:
+        hint = f"at most {max_offset_mm:g} mm is accepted (are the coordinates in the MRI frame?)"
+    return f"{field} is {_metres_text(d)} from the cortex; {hint}"
+
+
+def text_problem(text: str, field: str, max_chars: int = MAX_NAME_CHARS) -> str | None:
+    """Why ``text`` cannot be a name or label (it is shown in lists, exports and the
+    journal), or None: too long, or holding a control character."""
+    if len(text) > max_chars:
+        return f"{field}: {len(text)} characters, at most {max_chars}"
+    for i, ch in enumerate(text):
+        if unicodedata.category(ch) in _CONTROL:
+            return f"{field}: control character {ch!a} at position {i + 1}"
+    return None
 
 
 def target_from_label(
