@@ -1,6 +1,10 @@
 // Shared by the pages: status line, on-target light, pulse button and key, camera picker.
 const navapp = {
   async json(url, options) {
+    // A JSON body says so: the server takes JSON only as application/json (415 otherwise).
+    if (options && typeof options.body === "string" && !(options.headers && options.headers["Content-Type"])) {
+      options = {...options, headers: {...options.headers, "Content-Type": "application/json"}};
+    }
     const r = await fetch(url, options);
     const text = await r.text();
     let body;

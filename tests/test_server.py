@@ -98,7 +98,10 @@ def service():
 
 
 def get(server: Server, path: str, data: bytes | None = None, method: str | None = None):
-    req = urllib.request.Request(f"http://127.0.0.1:{server.port}{path}", data, method=method)
+    headers = {"Content-Type": "application/json"} if data is not None else {}
+    req = urllib.request.Request(
+        f"http://127.0.0.1:{server.port}{path}", data, headers, method=method
+    )
     try:
         with urllib.request.urlopen(req, timeout=10) as r:
             return r.status, json.loads(r.read())

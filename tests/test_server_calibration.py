@@ -115,7 +115,10 @@ def test_live_intrinsics_capture_calibrate_apply_and_restart(board_video, anatom
 
 def _post(server: Server, path: str, body: dict | None = None) -> tuple[int, dict]:
     data = json.dumps(body or {}).encode()
-    req = urllib.request.Request(f"http://127.0.0.1:{server.port}{path}", data, method="POST")
+    headers = {"Content-Type": "application/json"}
+    req = urllib.request.Request(
+        f"http://127.0.0.1:{server.port}{path}", data, headers, method="POST"
+    )
     try:
         with urllib.request.urlopen(req, timeout=60) as r:
             return r.status, json.loads(r.read())

@@ -77,7 +77,10 @@ def service(devices):
 def call(server: Server, path: str, data: bytes | dict | None = None, method: str | None = None):
     if isinstance(data, dict):
         data = json.dumps(data).encode()
-    req = urllib.request.Request(f"http://127.0.0.1:{server.port}{path}", data, method=method)
+    headers = {"Content-Type": "application/json"} if data is not None else {}
+    req = urllib.request.Request(
+        f"http://127.0.0.1:{server.port}{path}", data, headers, method=method
+    )
     try:
         with urllib.request.urlopen(req, timeout=20) as r:
             body = r.read()

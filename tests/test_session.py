@@ -267,7 +267,8 @@ class Demo:
 
     def call(self, path: str, body: bytes | dict | None = None, method: str = "GET"):
         data = json.dumps(body).encode() if isinstance(body, dict) else body
-        req = urllib.request.Request(self.url + path, data=data, method=method)
+        headers = {"Content-Type": "application/json"} if isinstance(body, dict) else {}
+        req = urllib.request.Request(self.url + path, data=data, headers=headers, method=method)
         try:
             with urllib.request.urlopen(req, timeout=10) as r:
                 raw = r.read()

@@ -41,12 +41,20 @@ from navapp.server.live import LiveNavigator, NavState, mri_ray
 from navapp.server.mailbox import Broadcast, Mailbox
 from navapp.session import Registration, Session, TargetImportError, read_targets_csv
 from navapp.targeting import (
+    MAX_NAME_CHARS,
+    MAX_TARGET_OFFSET_MM,
     StimulationEvent,
     Target,
+    cortex_offset_problem,
     stimulation_event,
     target_from_cortex_point,
     target_from_label,
+    text_problem,
 )
+
+MAX_LABEL_CHARS = 16  # EEG positions: "C3", "FCC3h"
+MAX_PULSE_LABEL_CHARS = 200
+MAX_IMPORT_TARGETS = 500
 
 
 class Source(Protocol):
@@ -108,6 +116,46 @@ class LatencyLog:
         return out
 
 
+class LoopLag:
+    """How late the app's loop wakes a sleeper (ms), over the last minute: blocking work
+    on the loop stalls tracking, the streams and every request, and shows here first.
+
+    A wake-up ``L`` late stands for every tick missed meanwhile (``L``, ``L - every``, ...),
+    so the figures weigh a stall by how long it lasted, as a client polling would see it."""
+
+    def __init__(self, every_s: float = 0.1, window_s: float = 60.0) -> None:
+        self.every_s = every_s
+        self.window_s = window_s
+        self.samples: deque[tuple[float, float]] = deque(maxlen=round(window_s / every_s))
+
+    def woke(self, now_s: float, late_s: float) -> None:
+        """A tick due ``late_s`` ago ran at ``now_s`` (monotonic seconds)."""
+        late_s = max(0.0, late_s)
+        missed = min(int(late_s / self.every_s), self.samples.maxlen or 0)
+        for k in range(missed, -1, -1):
+            self.samples.append((now_s, 1000.0 * (late_s - k * self.every_s)))
+
+    async def run(self) -> None:
+        while True:
+            due = time.monotonic() + self.every_s
+            await asyncio.sleep(self.every_s)
+            now = time.monotonic()
+            self.woke(now, now - due)
+
+    def summary(self, now_s: float | None = None) -> dict:
+        now_s = time.monotonic() if now_s is None else now_s
+        ms = [m for t, m in self.samples if now_s - t <= self.window_s]
+        if not ms:
+            return {"median": None, "p95": None, "max": None, "n": 0}
+        a = np.asarray(ms)
+        return {
+            "median": round(float(np.median(a)), 2),
+            "p95": round(float(np.percentile(a, 95)), 2),
+            "max": round(float(a.max()), 2),
+            "n": len(a),
+        }
+
+
 class NavApp:
     """The navigation process: source, tracking, targets, registration, pulses, publishing."""
 
@@ -120,14 +168,19 @@ class NavApp:
         session_dir: str | Path | None = None,
         rig_files: Iterable[str | Path] = (),
         workers: int = 3,
+        max_target_offset_mm: float = MAX_TARGET_OFFSET_MM,
     ) -> None:
         self.source = source
+        self.max_target_offset_mm = max_target_offset_mm
         self.rig = source.rig
         self.anatomy = anatomy
         self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="navapp-work")
         self._track_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="navapp-track")
         # Views (warps, JPEG encoding) have their own workers: they can queue, tracking not.
         self.view_pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="navapp-view")
+        # Requests' heavy work (imports, registration solves, exports): never on the loop.
+        self.request_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="navapp-req")
+        self.loop_lag = LoopLag()
         self.registration = RegistrationFlow(
             source="given" if T_head_mri is not None else "identity"
         )
@@ -206,6 +259,7 @@ class NavApp:
         self._tasks = [
             asyncio.create_task(self._capture(), name="capture"),
             asyncio.create_task(self._track(), name="track"),
+            asyncio.create_task(self.loop_lag.run(), name="loop-lag"),
         ]
 
     async def stop(self) -> None:
@@ -220,6 +274,7 @@ class NavApp:
         self.pool.shutdown(wait=False, cancel_futures=True)
         self._track_pool.shutdown(wait=False, cancel_futures=True)
         self.view_pool.shutdown(wait=False, cancel_futures=True)
+        self.request_pool.shutdown(wait=False, cancel_futures=True)
         self.calibration.close()
         self.session.close()
 
@@ -296,15 +351,27 @@ class NavApp:
         return tid
 
     def add_target_label(self, label: str, name: str | None = None) -> str:
+        label = _checked_text(str(label).strip(), "label", MAX_LABEL_CHARS)
+        name = _checked_text(name.strip(), "name") if name else None
         try:
-            t = target_from_label(self.anatomy, str(label).strip(), name or None)
+            t = target_from_label(self.anatomy, label, name or None)
         except AnatomyError as e:
             raise AppError(str(e)) from None
         return self._add(t)
 
     def add_target_mri(self, point_mri: np.ndarray, name: str | None = None) -> str:
-        n = name or f"T{len(self.targets) + 1}"
-        return self._add(target_from_cortex_point(self.anatomy, np.asarray(point_mri, float), n))
+        """A target at the cortex point nearest ``point_mri`` (metres, MRI frame); refused
+        when that is more than ``max_target_offset_mm`` away (mistaken units or frame)."""
+        p = np.asarray(point_mri, float).reshape(3)
+        if not np.all(np.isfinite(p)):
+            raise AppError("point_mri: expected 3 finite numbers")
+        problem = cortex_offset_problem(self.anatomy, p, self.max_target_offset_mm)
+        if problem:
+            raise AppError(problem)
+        n = _checked_text(name.strip(), "name") if name else ""
+        return self._add(
+            target_from_cortex_point(self.anatomy, p, n or f"T{len(self.targets) + 1}")
+        )
 
     def pick_cortex(self, origin_world: np.ndarray, dir_world: np.ndarray) -> np.ndarray:
         """MRI-frame cortex point under a world ray (a click), or ``AppError``."""
@@ -327,15 +394,15 @@ class NavApp:
     def get_target(self, tid: str) -> Target:
         if tid not in self.targets:
             raise NotFoundError(
-                f"unknown target id {tid!r} (known: {', '.join(self.targets) or 'none'})"
+                f"unknown target id {tid!r:.40} (known: {', '.join(self.targets) or 'none'})"
             )
         return self.targets[tid]
 
     def rename_target(self, tid: str, name: str) -> None:
         t = self.get_target(tid)
-        name = str(name).strip()
+        name = _checked_text(str(name).strip(), "name")
         if not name:
-            raise AppError("a target name cannot be empty")
+            raise AppError("name: a target name cannot be empty")
         self.session.target_renamed(tid, name)
         self.targets[tid] = Target(
             name, t.point_mri, t.entry_mri, t.axis_mri, t.handle_mri, t.normal_mri, t.source
@@ -365,8 +432,15 @@ class NavApp:
             "targets": [{"id": k, **t.to_json()} for k, t in self.targets.items()],
         }
 
-    def import_targets_csv(self, text: str, where: str = "targets.csv") -> list[str]:
-        """Add the targets of a CSV (``session.read_targets_csv``); none if any row is bad."""
+    async def import_targets_csv(self, text: str, where: str = "targets.csv") -> list[str]:
+        """Add the targets of a CSV (``session.read_targets_csv``); none if any row is bad.
+        Parsing and placing run on a worker: a file of hundreds of rows takes a while."""
+        loop = asyncio.get_running_loop()
+        targets = await loop.run_in_executor(self.request_pool, self.parse_targets_csv, text, where)
+        return [self._add(t, activate=False) for t in targets]
+
+    def parse_targets_csv(self, text: str, where: str = "targets.csv") -> list[Target]:
+        """The targets of a CSV, each point checked against the cortex (any thread)."""
 
         def complete(name: str, point_mri: np.ndarray) -> Target:
             try:
@@ -374,15 +448,20 @@ class NavApp:
             except AnatomyError as e:
                 raise ValueError(str(e)) from None
 
+        def check(point_mri: np.ndarray) -> str | None:
+            return cortex_offset_problem(
+                self.anatomy, point_mri, self.max_target_offset_mm, unit_m=1e-3
+            )
+
         try:
-            targets = read_targets_csv(text, where, complete)
+            return read_targets_csv(text, where, complete, check, MAX_IMPORT_TARGETS)
         except TargetImportError as e:
             raise AppError(str(e)) from None
-        return [self._add(t, activate=False) for t in targets]
 
     # ---- pulses -------------------------------------------------------------------------
     def log_pulse(self, label: str = "") -> StimulationEvent:
         """Record a pulse with this frame's poses; fsync'd to the journal before returning."""
+        label = _checked_text(label, "label", MAX_PULSE_LABEL_CHARS)
         st = self.state
         target = self.targets.get(self.active_id) if self.active_id else None
         ev = stimulation_event(
@@ -419,7 +498,7 @@ class NavApp:
     def digitize_fiducial(self, name: str) -> np.ndarray:
         if name not in self.anatomy.fiducials_mri:
             known = ", ".join(self.anatomy.fiducials_mri)
-            raise AppError(f"unknown fiducial {name!r} (known: {known})")
+            raise AppError(f"name: unknown fiducial {name!r:.40} (known: {known})")
         p = self._tool_in_head()
         self.session.fiducial(name, p)  # on disk before it is shown
         self.registration.fiducials_head[name] = p
@@ -442,29 +521,48 @@ class NavApp:
         r.candidate = r.candidate_rms_mm = r.candidate_fre_mm = None
         self._changed("registration")
 
-    def compute_registration(self) -> dict:
+    def _registration_points(self) -> tuple[dict[str, np.ndarray], list[np.ndarray]]:
         r = self.registration
         missing = [k for k in self.anatomy.fiducials_mri if k not in r.fiducials_head]
         if missing:
             raise AppError(f"digitize the fiducials first: {', '.join(missing)} missing")
+        return dict(r.fiducials_head), list(r.scalp_points_head)
+
+    def _solve_registration(
+        self, fids: dict[str, np.ndarray], scalp: list[np.ndarray]
+    ) -> tuple[np.ndarray, float | None, dict[str, float]]:
+        """Fiducials, then ICP on the scalp points (any thread: it touches no app state)."""
         try:
-            reg = register_fiducials(self.anatomy.fiducials_mri, r.fiducials_head, "isotropic")
+            reg = register_fiducials(self.anatomy.fiducials_mri, fids, "isotropic")
             T, rms = reg.T_head_mri, None
-            if len(r.scalp_points_head) >= 10:
+            if len(scalp) >= 10:
                 icp = refine_icp(
                     self.anatomy.scalp_index,
-                    np.array(r.scalp_points_head),
+                    np.array(scalp),
                     reg,
                     scaling="anisotropic",
-                    landmarks=(self.anatomy.fiducials_mri, r.fiducials_head),
+                    landmarks=(self.anatomy.fiducials_mri, fids),
                 )
                 T, rms = icp.T_head_mri, icp.rms_mm
         except RegistrationError as e:
             raise AppError(str(e)) from None
-        r.candidate, r.candidate_rms_mm = T, rms
-        r.candidate_fre_mm = reg.fre_by_name()
+        return T, rms, reg.fre_by_name()
+
+    def _set_candidate(self, solved: tuple[np.ndarray, float | None, dict[str, float]]) -> dict:
+        r = self.registration
+        r.candidate, r.candidate_rms_mm, r.candidate_fre_mm = solved
         self._changed("registration")
         return r.to_json()
+
+    def compute_registration(self) -> dict:
+        return self._set_candidate(self._solve_registration(*self._registration_points()))
+
+    async def compute_registration_async(self) -> dict:
+        """``compute_registration`` from a request: the ICP runs on a worker, not the loop."""
+        points = self._registration_points()
+        loop = asyncio.get_running_loop()
+        solved = await loop.run_in_executor(self.request_pool, self._solve_registration, *points)
+        return self._set_candidate(solved)
 
     def accept_registration(self) -> None:
         r = self.registration
@@ -484,7 +582,7 @@ class NavApp:
     def camera_model(self, name: str) -> CameraModel:
         if name not in self.rig.camera_names:
             known = ", ".join(self.rig.camera_names)
-            raise NotFoundError(f"unknown camera {name!r} (known: {known})")
+            raise NotFoundError(f"camera: unknown camera {name!r:.40} (known: {known})")
         return self.rig.camera(name)
 
     def scratch_folder(self) -> Path:
@@ -569,8 +667,17 @@ class NavApp:
             "devices": {} if self.devices is None else self.devices.status(),
             "calibration": self.calibration.to_json(),
             "latency": self.latency.summary(),
+            "loop_lag_ms": self.loop_lag.summary(),
             "errors": list(self.errors)[-10:],
         }
+
+
+def _checked_text(text: str, field: str, max_chars: int = MAX_NAME_CHARS) -> str:
+    """``text`` if it can be a name or label, else an ``AppError`` naming ``field``."""
+    problem = text_problem(text, field, max_chars)
+    if problem:
+        raise AppError(problem)
+    return text
 
 
 class AppThread:

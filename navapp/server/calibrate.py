@@ -91,12 +91,13 @@ class LiveIntrinsics:
         *,
         max_views: int = DEFAULT_MAX_VIEWS,
         max_kept: int = MAX_KEPT_VIEWS,
+        detector: BoardDetector | None = None,
     ) -> None:
         self.camera = camera
         self.spec = spec
         self.max_views = max_views
         self.max_kept = max_kept
-        self._detector = BoardDetector(spec)
+        self._detector = detector or BoardDetector(spec)
         self._lock = threading.Lock()
         self.kept: list[tuple[str, Image]] = []
         self._moments: list[np.ndarray] = []
@@ -325,11 +326,26 @@ class CalibrationSteps:
         return await asyncio.get_running_loop().run_in_executor(self.pool, fn, *args)
 
     # ---- intrinsics ----------------------------------------------------------------------
-    def start_intrinsics(self, camera: str, spec: BoardSpec, max_views: int = DEFAULT_MAX_VIEWS):
+    def start_intrinsics(
+        self,
+        camera: str,
+        spec: BoardSpec,
+        max_views: int = DEFAULT_MAX_VIEWS,
+        detector: BoardDetector | None = None,
+    ) -> IntrinsicsStatus:
         cam = self.app.camera_model(camera)
-        self.intrinsics = LiveIntrinsics(cam, spec, max_views=max_views)
+        self.intrinsics = LiveIntrinsics(cam, spec, max_views=max_views, detector=detector)
         self.app.changed("calibration")
         return self.intrinsics.status()
+
+    async def begin_intrinsics(
+        self, camera: str, spec: BoardSpec, max_views: int = DEFAULT_MAX_VIEWS
+    ) -> IntrinsicsStatus:
+        """``start_intrinsics`` from a request: the board's detector is made on the worker
+        (a large ChArUco board takes ~50 ms, too long for the app's loop)."""
+        self.app.camera_model(camera)  # an unknown camera is refused before any work
+        detector = await self._run(BoardDetector, spec)
+        return self.start_intrinsics(camera, spec, max_views, detector)
 
     def _need_intrinsics(self) -> LiveIntrinsics:
         if self.intrinsics is None:

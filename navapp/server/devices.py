@@ -133,7 +133,10 @@ class DeviceTracker:
     def step(self, frame: CameraFrame, st: NavState | None) -> DeviceView:
         """Track one frame (worker thread): pose from the head tags, then the overlay."""
         t0 = time.perf_counter()
-        gray = simplejpeg.decode_jpeg(frame.jpeg, colorspace="GRAY")[..., 0]
+        try:  # the header was checked on arrival; a body cut short or corrupt fails here
+            gray = simplejpeg.decode_jpeg(frame.jpeg, colorspace="GRAY")[..., 0]
+        except ValueError as e:
+            raise UploadError(f"body: not a decodable JPEG ({e})") from None
         name = self.dev.name
         res = self.tracker.process({name: gray}, self.index, frame.timestamp_s)
         T_cam_head = res.T_world("head")

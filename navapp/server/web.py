@@ -11,9 +11,12 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import hmac
 import io
 import json
+import math
+import re
 import secrets
 import ssl
 import subprocess
@@ -38,12 +41,15 @@ from navapp.server.app import AppError, NavApp, NotFoundError
 from navapp.server.devices import DeviceBusyError, DeviceHub, annotate_device
 from navapp.server.scene import VIEWER_KEY_RE, VIEWER_PATH, SceneView
 from navapp.server.views import annotate
+from navapp.targeting import text_problem
 
 STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
 COOKIE = "navapp_token"
 STREAM_FPS = 15.0
 MAX_JSON_BYTES = 64 * 1024
 MAX_UPLOAD_BYTES = 8 * 1024 * 1024
+MAX_CSV_BYTES = 2 * 1024 * 1024
+MAX_BOARD_SIDE = 50  # corners (chessboard) or squares (ChArUco) across: printable boards have < 20
 
 APP_KEY = web.AppKey("navapp", NavApp)
 SCENE_KEY = web.AppKey("scene", SceneView)
@@ -106,31 +112,105 @@ async def headers_middleware(request: web.Request, handler: Any) -> web.StreamRe
     return resp
 
 
-async def read_json(request: web.Request) -> dict:
-    """The request body as a JSON object, or a clear 400."""
-    if request.content_length is not None and request.content_length > MAX_JSON_BYTES:
-        raise AppError(f"request body too large (limit {MAX_JSON_BYTES} bytes)")
-    raw = await request.read()
-    if not raw:
-        return {}
+MAX_JSON_DEPTH = 32
+MAX_NUMBER_CHARS = 40  # longer numbers fit no field; they are kept as inf and refused by it
+_JSON_TOKENS = re.compile(rb'"(?:[^"\\]|\\.)*"|[\[\]{}]')
+
+
+async def read_body(request: web.Request, limit: int, what: str) -> bytes:
+    """The body, at most ``limit`` bytes, chunked or not (a chunked body has no length)."""
+    too_big = f"{what}: larger than {limit} bytes"
+    if request.content_length is not None and request.content_length > limit:
+        raise AppError(too_big)
+    chunks, n = [], 0
+    async for chunk in request.content.iter_any():
+        n += len(chunk)
+        if n > limit:
+            raise AppError(too_big)
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
+class OversizedNumber(float):
+    """A JSON number with more digits than any field takes: parsed as inf (so every
+    field's check refuses it) but shown by its length, not as a 5000-digit echo."""
+
+    digits: int
+
+    def __new__(cls, text: str) -> OversizedNumber:
+        obj = super().__new__(cls, math.inf)
+        obj.digits = len(text)
+        return obj
+
+    def __repr__(self) -> str:
+        return f"<a number of {self.digits} characters>"
+
+
+def _json_number(kind: type) -> Callable[[str], Any]:
+    def parse(text: str) -> Any:
+        return kind(text) if len(text) <= MAX_NUMBER_CHARS else OversizedNumber(text)
+
+    return parse
+
+
+def json_depth(raw: bytes) -> int:
+    """How deep the brackets of a JSON text nest (strings skipped); cheap, no recursion."""
+    depth = deepest = 0
+    for m in _JSON_TOKENS.finditer(raw):
+        tok = m.group()
+        if tok in (b"[", b"{"):
+            depth += 1
+            deepest = max(deepest, depth)
+        elif tok in (b"]", b"}"):
+            depth -= 1
+    return deepest
+
+
+def parse_json_object(raw: bytes) -> dict:
+    """A JSON object from bytes, or an ``AppError`` naming the body and what is wrong."""
+    if json_depth(raw) > MAX_JSON_DEPTH:
+        raise AppError(f"body: JSON nested deeper than {MAX_JSON_DEPTH} levels")
     try:
-        data = json.loads(raw)
+        data = json.loads(raw, parse_int=_json_number(int), parse_float=_json_number(float))
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise AppError(f"malformed JSON: {e}") from None
+        raise AppError(f"body: malformed JSON: {e}") from None
+    except (ValueError, RecursionError) as e:
+        raise AppError(f"body: malformed JSON: {e!s:.80}") from None
     if not isinstance(data, dict):
-        raise AppError("expected a JSON object")
+        raise AppError("body: expected a JSON object")
     return data
 
 
+async def read_json(request: web.Request) -> dict:
+    """The request body as a JSON object: at most ``MAX_JSON_BYTES`` however it is sent,
+    ``application/json`` when not empty (415 otherwise), else a clear 400."""
+    raw = await read_body(request, MAX_JSON_BYTES, "body")
+    if not raw.strip():
+        return {}
+    if request.content_type != "application/json":
+        msg = f"body: expected Content-Type application/json, got {request.content_type:.60}"
+        raise web.HTTPUnsupportedMediaType(
+            text=json.dumps({"error": msg}), content_type="application/json"
+        )
+    return parse_json_object(raw)
+
+
+def _number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
 def _vec3(data: dict, key: str) -> np.ndarray:
+    """Three finite JSON numbers (not strings, not booleans) as a float array."""
     v = data.get(key)
-    try:
-        a = np.asarray(v, dtype=float)
-    except (TypeError, ValueError):
-        raise AppError(f"{key}: expected 3 numbers, got {v!r:.60}") from None
-    if a.shape != (3,) or not np.all(np.isfinite(a)):
-        raise AppError(f"{key}: expected 3 finite numbers, got {v!r:.60}")
-    return a
+    if not isinstance(v, list) or len(v) != 3 or not all(_number(x) for x in v):
+        raise AppError(f"{key}: expected 3 finite numbers, got {_show(v)}")
+    return np.array(v, dtype=float)
+
+
+def _show(v: Any, n: int = 60) -> str:
+    """A value for an error message, cut short (a field may hold 64 kB)."""
+    text = repr(v)
+    return text if len(text) <= n else text[: n - 3] + "..."
 
 
 # ---- handlers --------------------------------------------------------------------------
@@ -230,7 +310,7 @@ async def registration(request: web.Request) -> web.Response:
     elif action == "scalp":
         app.collect_scalp_point()
     elif action == "compute":
-        app.compute_registration()
+        await app.compute_registration_async()
     elif action == "accept":
         app.accept_registration()
     elif action == "clear":
@@ -254,37 +334,42 @@ async def session_export(request: web.Request) -> web.Response:
 
 
 async def session_file(request: web.Request) -> web.Response:
-    """targets.csv/json, pulses.csv/json: the Brainsight/Localite-like exports."""
-    st = request.app[APP_KEY].session.state
+    """targets.csv/json, pulses.csv/json: the Brainsight/Localite-like exports, written
+    on a worker from a copy of the state (thousands of pulses take a while)."""
+    app = request.app[APP_KEY]
     name = request.match_info["name"]
-    if name == "targets.csv":
-        body, kind = session_io.targets_csv(st.targets, st.active_id), "text/csv"
-    elif name == "pulses.csv":
-        body, kind = session_io.pulses_csv(st), "text/csv"
-    elif name == "targets.json":
-        body = json.dumps(session_io.targets_json(st.targets, st.active_id))
-        kind = "application/json"
-    elif name == "pulses.json":
-        body, kind = json.dumps(session_io.pulses_json(st)), "application/json"
-    else:
-        raise NotFoundError(
-            f"unknown export {name!r} (targets.csv, targets.json, pulses.csv, pulses.json)"
-        )
+    if name not in EXPORTS:
+        raise NotFoundError(f"unknown export {name!r} ({', '.join(EXPORTS)})")
+    st = app.session.state
+    copy = dataclasses.replace(st, targets=dict(st.targets), pulses=list(st.pulses))
+    loop = asyncio.get_running_loop()
+    body = await loop.run_in_executor(app.request_pool, EXPORTS[name], copy)
+    kind = "text/csv" if name.endswith(".csv") else "application/json"
     disposition = f'attachment; filename="{name}"'
     return web.Response(text=body, content_type=kind, headers={"Content-Disposition": disposition})
 
 
+EXPORTS: dict[str, Callable[[Any], str]] = {
+    "targets.csv": lambda st: session_io.targets_csv(st.targets, st.active_id),
+    "targets.json": lambda st: json.dumps(session_io.targets_json(st.targets, st.active_id)),
+    "pulses.csv": session_io.pulses_csv,
+    "pulses.json": lambda st: json.dumps(session_io.pulses_json(st)),
+}
+
+
 async def import_targets(request: web.Request) -> web.Response:
     """A targets CSV as the body (columns as in targets.csv); all rows or none."""
-    if request.content_length is not None and request.content_length > MAX_UPLOAD_BYTES:
-        raise AppError(f"CSV too large (limit {MAX_UPLOAD_BYTES} bytes)")
-    raw = await request.read()
+    raw = await read_body(request, MAX_CSV_BYTES, "targets CSV")
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as e:
         raise AppError(f"targets CSV: not UTF-8 text (byte {e.start})") from None
     app = request.app[APP_KEY]
-    ids = app.import_targets_csv(text, request.query.get("name", "targets.csv"))
+    where = request.query.get("name", "targets.csv")
+    problem = text_problem(where, "name", 200)
+    if problem:
+        raise AppError(problem)
+    ids = await app.import_targets_csv(text, where)
     return web.json_response({"imported": ids, **app.targets_json()}, status=201)
 
 
@@ -361,9 +446,7 @@ async def upload_frame(request: web.Request) -> web.Response:
             f"camera {name} is a fixed camera of the rig and does not take uploads: "
             "set up a browser device (POST /api/devices) and upload to its name"
         )
-    if request.content_length is not None and request.content_length > MAX_UPLOAD_BYTES:
-        raise AppError(f"frame too large (limit {MAX_UPLOAD_BYTES} bytes)")
-    data = await request.read()
+    data = await read_body(request, MAX_UPLOAD_BYTES, "frame")
     try:
         view = await hub.upload(name, data)
     except UnknownDeviceError as e:
@@ -438,16 +521,16 @@ def board_from_json(data: dict) -> BoardSpec:
     ints = {}
     for key in ("cols", "rows"):
         v = data.get(key)
-        if not isinstance(v, int) or isinstance(v, bool):
-            raise AppError(f"{key}: expected a whole number, got {v!r:.40}")
+        if not isinstance(v, int) or isinstance(v, bool) or not 2 <= v <= MAX_BOARD_SIDE:
+            raise AppError(f"{key}: expected a whole number 2-{MAX_BOARD_SIDE}, got {_show(v, 40)}")
         ints[key] = v
     nums = {}
     for key in ("square_m", "marker_m"):
         v = data.get(key)
         if v is None and key == "marker_m":
             continue
-        if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v):
-            raise AppError(f"{key}: expected a size in metres, got {v!r:.40}")
+        if not _number(v):
+            raise AppError(f"{key}: expected a size in metres, got {_show(v, 40)}")
         nums[key] = float(v)
     extra = {}
     if "dictionary" in data:
@@ -478,9 +561,13 @@ async def calibration(request: web.Request) -> web.Response:
             if not isinstance(camera, str):
                 raise AppError("camera: expected a camera name of the rig")
             max_views = data.get("max_views", DEFAULT_MAX_VIEWS)
-            if not isinstance(max_views, int) or not 3 <= max_views <= 200:
-                raise AppError(f"max_views: expected a whole number 3-200, got {max_views!r:.40}")
-            st = steps.start_intrinsics(camera, board_from_json(data), max_views)
+            if not isinstance(max_views, int) or isinstance(max_views, bool):
+                raise AppError(
+                    f"max_views: expected a whole number 3-200, got {_show(max_views, 40)}"
+                )
+            if not 3 <= max_views <= 200:
+                raise AppError(f"max_views: expected a whole number 3-200, got {max_views}")
+            st = await steps.begin_intrinsics(camera, board_from_json(data), max_views)
             return web.json_response(st.to_json(), status=201)
         if action == "calibrate":
             return web.json_response((await steps.calibrate_intrinsics()).to_json())
@@ -493,7 +580,7 @@ async def calibration(request: web.Request) -> web.Response:
         if action == "start":
             frames = data.get("frames", 40)
             if not isinstance(frames, int) or isinstance(frames, bool):
-                raise AppError(f"frames: expected a whole number, got {frames!r:.40}")
+                raise AppError(f"frames: expected a whole number, got {_show(frames, 40)}")
             return web.json_response(steps.start_extrinsics(frames), status=201)
         if action == "check":
             return web.json_response(await steps.check_extrinsics())
@@ -513,10 +600,16 @@ async def calibration_preview(request: web.Request) -> web.Response:
     step = app.calibration.intrinsics
     if step is None:
         raise NotFoundError("no intrinsics capture is running")
-    rgb = await asyncio.get_running_loop().run_in_executor(app.view_pool, step.preview)
-    if rgb is None:
+
+    def encode() -> bytes | None:
+        rgb = step.preview()
+        if rgb is None:
+            return None
+        return simplejpeg.encode_jpeg(np.ascontiguousarray(rgb), quality=80, colorspace="RGB")
+
+    data = await asyncio.get_running_loop().run_in_executor(app.view_pool, encode)
+    if data is None:
         raise NotFoundError(f"{step.camera.name}: no frame yet")
-    data = simplejpeg.encode_jpeg(np.ascontiguousarray(rgb), quality=80, colorspace="RGB")
     return web.Response(body=data, content_type="image/jpeg")
 
 
@@ -525,9 +618,15 @@ async def qr_code(request: web.Request) -> web.Response:
     url = request.app[URL_KEY]()
     if not url:
         raise NotFoundError("the server's address is not known yet")
-    buf = io.BytesIO()
-    segno.make(url, error="m").save(buf, kind="png", scale=6, border=3)
-    return web.Response(body=buf.getvalue(), content_type="image/png")
+
+    def png() -> bytes:
+        buf = io.BytesIO()
+        segno.make(url, error="m").save(buf, kind="png", scale=6, border=3)
+        return buf.getvalue()
+
+    app = request.app[APP_KEY]
+    data = await asyncio.get_running_loop().run_in_executor(app.request_pool, png)
+    return web.Response(body=data, content_type="image/png")
 
 
 # ---- the viser proxy ---------------------------------------------------------------------
