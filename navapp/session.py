@@ -662,13 +662,18 @@ def _csv_rows(
 
 
 def _csv_error(e: csv.Error, n: int, where: str, lines: list[str], cols: list[str]) -> str:
+    """One line for a csv.Error; a cell over the size limit is found and named (the
+    reader's line count may lag behind the line that holds it)."""
     limit = csv.field_size_limit()
     if "field limit" not in str(e):
         return f"{where}: line {n}: not CSV ({e})"
-    cells = lines[n - 1].split(",") if 0 < n <= len(lines) else []
-    i = next((i for i, c in enumerate(cells) if len(c) > limit), None)
-    col = f", column {cols[i]}" if i is not None and i < len(cols) else ""
-    return f"{where}: line {n}{col}: a cell longer than {limit} characters"
+    for k in range(max(n, 1) - 1, len(lines)):
+        cells = lines[k].split(",")
+        i = next((i for i, c in enumerate(cells) if len(c) > limit), None)
+        if i is not None:
+            col = f", column {cols[i]}" if i < len(cols) else ""
+            return f"{where}: line {k + 1}{col}: a cell longer than {limit} characters"
+    return f"{where}: line {n}: a cell longer than {limit} characters"
 
 
 def read_targets_csv(

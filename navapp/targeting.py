@@ -390,14 +390,14 @@ def cortex_offset_problem(
     A point more than ``max_offset_mm`` from the cortex would be moved far to the nearest
     cortex point: mistaken units or frame, not a target. ``unit_m`` is the unit the user
     wrote the coordinates in (1: metres, 1e-3: millimetres), to recognise the other unit."""
+    given = float(np.max(np.abs(np.asarray(point_mri, float)))) / unit_m
+    if unit_m != 1.0 and given < 1.0:  # millimetres expected: metres put it at the origin
+        return f"{field} is within 1 mm of the MRI origin; coordinates are in millimetres"
     d = cortex_distance_m(anatomy, point_mri)
     if d * 1e3 <= max_offset_mm:
         return None
-    given = float(np.max(np.abs(np.asarray(point_mri, float)))) / unit_m
     if unit_m == 1.0 and given > 1.0:  # metres expected, millimetre-sized numbers
         hint = "coordinates are in metres"
-    elif unit_m != 1.0 and given < 1.0:  # millimetres expected, metre-sized numbers
-        hint = "coordinates are in millimetres"
     else:
         hint = f"at most {max_offset_mm:g} mm is accepted (are the coordinates in the MRI frame?)"
     return f"{field} is {_metres_text(d)} from the cortex; {hint}"

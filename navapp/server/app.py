@@ -41,6 +41,7 @@ from navapp.server.live import LiveNavigator, NavState, mri_ray
 from navapp.server.mailbox import Broadcast, Mailbox
 from navapp.session import Registration, Session, TargetImportError, read_targets_csv
 from navapp.targeting import (
+    FAR_M,
     MAX_NAME_CHARS,
     MAX_TARGET_OFFSET_MM,
     StimulationEvent,
@@ -378,8 +379,11 @@ class NavApp:
         st = self.state
         o = np.asarray(origin_world, float).reshape(3)
         d = np.asarray(dir_world, float).reshape(3)
-        if not (np.all(np.isfinite(o)) and np.all(np.isfinite(d)) and np.linalg.norm(d) > 0):
+        if not (np.all(np.isfinite(o)) and np.all(np.isfinite(d)) and np.any(d != 0)):
             raise AppError("click ray: origin and direction must be finite, direction non-zero")
+        if np.max(np.abs(o)) > FAR_M:
+            raise AppError(f"ray_origin: farther than {FAR_M:g} m; coordinates are in metres")
+        d = d / np.max(np.abs(d))  # any finite direction, however long, without overflow
         ray = None if st is None else mri_ray(st, o, d)
         if ray is None:
             raise AppError("the head is not tracked: cannot place a target on the brain")
