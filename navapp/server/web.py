@@ -485,7 +485,7 @@ async def device_frame(request: web.Request) -> web.Response:
         raise NotFoundError(str(e)) from None
     view = hub.latest.get(name)
     if view is None:
-        return _json_error(503, f"device {name} has sent no frame yet")
+        raise NotFoundError(f"device {name}: no frame yet")  # as the preview: not a 5xx
 
     def encode() -> bytes:
         _ok, buf = cv2.imencode(".jpg", annotate_device(view), [cv2.IMWRITE_JPEG_QUALITY, 75])
