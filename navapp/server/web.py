@@ -83,16 +83,24 @@ async def errors_middleware(request: web.Request, handler: Any) -> web.StreamRes
         return _json_error(500, f"internal error: {type(e).__name__}")
 
 
+def _harden(headers: Any) -> None:
+    headers.setdefault("X-Content-Type-Options", "nosniff")
+    headers.setdefault("Content-Security-Policy", "frame-ancestors 'self'")
+    # Other sites may not embed our images or frames, nor learn our addresses (tokens).
+    headers.setdefault("Cross-Origin-Resource-Policy", "same-origin")
+    headers.setdefault("Referrer-Policy", "no-referrer")
+    headers.setdefault("Cache-Control", "no-store")
+
+
 @web.middleware
 async def headers_middleware(request: web.Request, handler: Any) -> web.StreamResponse:
-    resp = await handler(request)
+    try:
+        resp = await handler(request)
+    except web.HTTPException as e:  # redirects and 415s carry the same headers
+        _harden(e.headers)
+        raise
     if not resp.prepared:
-        resp.headers.setdefault("X-Content-Type-Options", "nosniff")
-        resp.headers.setdefault("Content-Security-Policy", "frame-ancestors 'self'")
-        # Other sites may not embed our images or frames, nor learn our addresses (tokens).
-        resp.headers.setdefault("Cross-Origin-Resource-Policy", "same-origin")
-        resp.headers.setdefault("Referrer-Policy", "no-referrer")
-        resp.headers.setdefault("Cache-Control", "no-store")
+        _harden(resp.headers)
     return resp
 
 
