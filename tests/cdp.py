@@ -15,21 +15,11 @@ import time
 import urllib.request
 from pathlib import Path
 
+from browser import CHROMIUM
+from browser import FLAGS as BROWSER_FLAGS
 from websockets.sync.client import connect
 
-CHROMIUM = Path("/usr/lib/chromium/chromium")
-FLAGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--remote-allow-origins=*",
-    "--remote-debugging-port=0",
-]
+FLAGS = ["--headless", *BROWSER_FLAGS, "--remote-allow-origins=*", "--remote-debugging-port=0"]
 
 
 class Browser:
@@ -60,7 +50,7 @@ class Browser:
         self._id += 1
         self.ws.send(json.dumps({"id": self._id, "method": method, "params": params}))
         while True:
-            msg = json.loads(self.ws.recv(timeout=30))
+            msg = json.loads(self.ws.recv(timeout=120))  # software WebGL, loaded machine
             if msg.get("id") == self._id:
                 if "error" in msg:
                     raise RuntimeError(f"{method}: {msg['error']}")

@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 import simplejpeg
 from apiclient import send
+from live import demo_server
 
-from navapp.server.app import AppThread, LoopLag, wait_until
-from navapp.server.launch import demo_app
+from navapp.server.app import LoopLag, wait_until
 from navapp.server.web import MAX_JSON_BYTES, Server
 from navapp.session import csv_text_cell, csv_text_value, read_targets_csv
 from navapp.targeting import cortex_offset_problem, text_problem
@@ -25,15 +25,8 @@ from navapp.targeting import cortex_offset_problem, text_problem
 
 @pytest.fixture(scope="module")
 def service():
-    async def main() -> Server:
-        app = demo_app(image_scale=1 / 4, loop_s=1.0)
-        return await Server(app, "127.0.0.1", 0).start()
-
-    th = AppThread(main)
-    server = th.start(timeout_s=60)
-    assert wait_until(lambda: server.app.frames_tracked > 10, 60)
-    yield th, server
-    th.stop()
+    with demo_server(image_scale=1 / 4, min_frames=11) as running:
+        yield running
 
 
 def post(server: Server, path: str, body=None, **kw):

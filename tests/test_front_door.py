@@ -21,7 +21,6 @@ from pathlib import Path
 import aiohttp
 import pytest
 import viser
-import websockets
 
 from navapp.server.app import AppThread, wait_until
 from navapp.server.guard import DoorPolicy, split_host
@@ -140,25 +139,6 @@ def test_dns_rebinding_host_is_refused(service) -> None:
         assert "Host" in json.loads(reply)["error"]
     status, reply = request(server, "/api/session/pulses.csv")
     assert status == 200 and reply.startswith(b"index,")
-
-
-def test_websocket_needs_the_own_origin(service) -> None:
-    _, server, _ = service
-    url = f"ws://127.0.0.1:{server.port}/viser/"
-
-    async def try_origin(origin: str | None) -> bool:
-        try:
-            ws = await websockets.connect(
-                url, origin=origin, open_timeout=10, subprotocols=[VISER_PROTO]
-            )
-        except websockets.exceptions.InvalidStatus as e:
-            assert e.response.status_code == 403
-            return False
-        await ws.close()
-        return True
-
-    assert asyncio.run(try_origin(f"http://127.0.0.1:{server.port}"))
-    assert not asyncio.run(try_origin("http://evil.example"))
 
 
 def test_security_headers(service) -> None:

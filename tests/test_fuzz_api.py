@@ -20,9 +20,9 @@ import numpy as np
 import pytest
 import simplejpeg
 from apiclient import JSON, Answer, send
+from live import demo_server
 
-from navapp.server.app import AppThread, wait_until
-from navapp.server.launch import demo_app
+from navapp.server.app import wait_until
 from navapp.server.web import Server
 
 SEED = 20250110
@@ -33,15 +33,8 @@ HUGE_INT = "9" * 5000
 
 @pytest.fixture(scope="module")
 def service():
-    async def main() -> Server:
-        app = demo_app(image_scale=1 / 4, loop_s=1.0)
-        return await Server(app, "127.0.0.1", 0).start()
-
-    th = AppThread(main)
-    server = th.start(timeout_s=60)
-    assert wait_until(lambda: server.app.frames_tracked > 10, 60)
-    yield th, server
-    th.stop()
+    with demo_server(image_scale=1 / 4, min_frames=11) as running:
+        yield running
 
 
 def device_jpeg(seed: int) -> bytes:

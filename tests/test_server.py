@@ -19,11 +19,11 @@ import pytest
 import trimesh
 import viser
 import websockets
+from live import demo_server
 
 from navapp.geometry import inv_T, look_at_T_world_cam, project_points, quat_wxyz_from_R
 from navapp.server.app import AppError, AppThread, wait_until
 from navapp.server.ar import three_js_pixel, virtual_camera
-from navapp.server.launch import demo_app
 from navapp.server.mailbox import Broadcast, Mailbox
 from navapp.server.web import Server, build_web_app
 
@@ -86,15 +86,8 @@ class FakeViewer:
 
 @pytest.fixture(scope="module")
 def service():
-    async def main() -> Server:
-        app = demo_app(image_scale=1 / 3, loop_s=1.0)
-        return await Server(app, "127.0.0.1", 0).start()
-
-    th = AppThread(main)
-    server = th.start(timeout_s=60)
-    assert wait_until(lambda: server.app.frames_tracked > 10, 60)
-    yield th, server
-    th.stop()
+    with demo_server(image_scale=1 / 3, min_frames=11) as running:
+        yield running
 
 
 def get(server: Server, path: str, data: bytes | None = None, method: str | None = None):
