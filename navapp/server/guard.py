@@ -96,20 +96,25 @@ class DoorPolicy:
         if parsed is None:
             return f"Host {host[:80]!r}: not a host name"
         name, port = parsed
+        if not self._our_name(name):
+            return (
+                f"Host {host[:80]!r} is not this server's name: open it by its address, "
+                "or start navapp with --allow-host NAME"
+            )
         if port != self.port:
             return f"Host {host[:80]!r}: port {port} is not this server's ({self.port})"
+        return None
+
+    def _our_name(self, name: str) -> bool:
+        """``localhost``, an --allow-host name, the bound name or address, a loopback
+        address, or any address when bound to all interfaces (addresses cannot rebind)."""
         if name == "localhost" or name in self.allowed_names:
-            return None
-        ip = _ip(name)
+            return True
         bound = self.bind_host.lower()
-        if ip is not None and (ip.is_loopback or bound in WILDCARDS or ip == _ip(bound)):
-            return None
-        if name == bound:
-            return None
-        return (
-            f"Host {host[:80]!r} is not this server's name: open it by its address, "
-            "or start navapp with --allow-host NAME"
-        )
+        ip = _ip(name)
+        if ip is None:
+            return name == bound
+        return ip.is_loopback or bound in WILDCARDS or ip == _ip(bound)
 
     def origin_refusal(self, request: web.Request) -> str | None:
         """Why a state-changing request or websocket did not come from this server's pages."""
