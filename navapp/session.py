@@ -50,7 +50,7 @@ import time
 import zlib
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -618,7 +618,7 @@ def open_session(folder: str | Path) -> SessionState:
 
 # ---- exports ----------------------------------------------------------------------------
 def _iso(t: float) -> str:
-    return datetime.fromtimestamp(t, timezone.utc).astimezone().isoformat(timespec="milliseconds")
+    return datetime.fromtimestamp(t, UTC).astimezone().isoformat(timespec="milliseconds")
 
 
 def _xyz(prefix: str, v: np.ndarray | None, scale: float = 1e3, unit: str = "mm") -> dict:

@@ -147,7 +147,7 @@ class Channel:
         self.bytes_sent += len(data)
         try:
             await asyncio.wait_for(self.writer.drain(), self.limits.stall_s)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             kib = self.buffered() / 1024
             self.close(f"not reading: {kib:.0f} KiB unsent for {self.limits.stall_s:g} s")
 
