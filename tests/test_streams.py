@@ -249,13 +249,22 @@ def test_fanout_skips_for_rate_and_drops_a_client_that_never_reads() -> None:
 
         tasks = [asyncio.create_task(read(i, r)) for i, (r, _) in enumerate(readers)]
         frame = b"frame" + b"x" * 2000 + b"\n"
-        peak = 0
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < 2.0:  # 100 frames/s of 2 kB
+        peak = offered = 0
+        t0 = loop.time()
+        while loop.time() - t0 < 2.0:  # 100 frames/s of 2 kB (fewer if the machine is busy)
             server.publish(frame)
+            offered += 1
             peak = max([peak, *(c.channel.buffered() for c in server.clients.values())])
             await asyncio.sleep(0.01)
-        out = {"counts": counts, "peak": peak, "dropped": list(server.dropped)}
+        elapsed = loop.time() - t0
+        stats = [c.channel.stats() for c in server.clients.values()]
+        sent = [st["sent"] for st in stats]
+        for _ in range(100):  # let the readers take what was sent
+            if counts == sent:
+                break
+            await asyncio.sleep(0.05)
+        out = {"counts": counts, "peak": peak, "dropped": list(server.dropped), "sent": sent}
+        out |= {"offered": offered, "elapsed": elapsed, "stats": stats}
         out["clients"] = len(server.clients)
         for t in tasks:
             t.cancel()
@@ -264,8 +273,14 @@ def test_fanout_skips_for_rate_and_drops_a_client_that_never_reads() -> None:
         return out
 
     out = asyncio.run(main())
-    # Readers get the rate limit's 50/s of the 100/s offered (skipping), not a backlog.
-    assert all(80 <= c <= 105 for c in out["counts"]), out
+    # Readers get at most the rate limit's 50/s of what was offered (skipping, not a
+    # backlog); every frame is either sent, skipped or still waiting in the one slot.
+    most = 50.0 * out["elapsed"] + 2
+    for st in out["stats"]:
+        assert st["sent"] <= most, out
+        assert st["sent"] + st["skipped"] in (out["offered"], out["offered"] - 1), out
+        assert st["skipped"] >= out["offered"] - most - 1, out
+    assert out["counts"] == out["sent"], out  # what was written was read, whole
     assert len(out["dropped"]) == 1 and "not reading" in out["dropped"][0], out
     assert out["clients"] == 2
     assert out["peak"] <= limits.high_water + 2 * 2006, out  # bounded, whatever the client
