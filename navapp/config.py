@@ -1,6 +1,6 @@
 """The rig: cameras and tagged rigid bodies, as frozen dataclasses validated at load.
 
-``rig.json`` is the contract with outside tools (DESIGN.md). Every validation
+``rig.json`` is the contract with outside tools (docs/design.md). Every validation
 error names the file and the exact field, e.g.
 ``rig.json: cameras[1].K: expected shape (3, 3), got (3,)``.
 """

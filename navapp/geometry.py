@@ -1,4 +1,4 @@
-"""SE(3) and camera conventions of navapp, written down once (see DESIGN.md).
+"""SE(3) and camera conventions of navapp, written down once (see docs/design.md).
 
 - ``T_a_b`` is a 4x4 homogeneous transform mapping points in frame b to frame a.
 - Metres and radians everywhere in code.

@@ -118,7 +118,7 @@ def prepare_rig(rec_path: str | Path, detector: str = "apriltag") -> Rig:
 
 
 def result_to_json(r: FrameResult) -> dict:
-    """One line of poses.jsonl (DESIGN.md), with uncertainty and provenance."""
+    """One line of poses.jsonl (docs/design.md), with uncertainty and provenance."""
     out: dict = {"frame": r.frame, "timestamp_s": r.timestamp_s}
     for name, pose in r.bodies.items():
         out[f"T_world_{name}"] = None if pose is None else as_list(pose.T_world_body)

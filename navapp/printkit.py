@@ -10,7 +10,7 @@ are snapped to whole pixels relative to each block's origin, so a black square o
 
 Tag image: OpenCV's ``DICT_APRILTAG_36h11`` marker (8x8 cells with its black border)
 plus one white cell around it; ``size_m`` is the black square, 8 of the 10 cells
-(DESIGN.md). The label under each tag marks the bottom of the printed image.
+(docs/design.md). The label under each tag marks the bottom of the printed image.
 """
 
 from __future__ import annotations

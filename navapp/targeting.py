@@ -1,6 +1,6 @@
 """Coil model, stimulation point, targets, guidance errors, on-target state, pulses.
 
-Coil frame (DESIGN.md): origin at the centre of the coil's scalp-facing surface, +z along
+Coil frame (docs/design.md): origin at the centre of the coil's scalp-facing surface, +z along
 the coil axis INTO the head (the stimulation direction), +x along the handle, y = z x x.
 The stimulation point is the first hit of ``origin + s * z`` (s > 0) on the cortex (the
 union of the cortex surfaces); when the axis misses, the cortex point nearest the coil

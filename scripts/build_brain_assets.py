@@ -8,7 +8,7 @@ here is needed at run time. No network: everything read here is inside the wheel
 
 Frame of every output: the fsaverage MRI frame (FreeSurfer surface RAS of fsaverage,
 which is MNI305 space), metres, RAS: x right ear, y nose, z up. This is navapp's head
-frame when ``T_head_mri`` is the identity (DESIGN.md).
+frame when ``T_head_mri`` is the identity (docs/design.md).
 """
 
 from __future__ import annotations

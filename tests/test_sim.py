@@ -48,7 +48,7 @@ def jpeg_gray(img: np.ndarray, quality: int) -> np.ndarray:
 
 
 def apriltag_corners(detector, gray: np.ndarray) -> dict[int, np.ndarray]:
-    """AprilTag 3 corners converted to OpenCV's order and pixel convention (DESIGN.md)."""
+    """AprilTag 3 corners converted to OpenCV's order and pixel convention (docs/design.md)."""
     return {d.tag_id: d.corners[[1, 0, 3, 2]] - 0.5 for d in detector.detect(gray)}
 
 

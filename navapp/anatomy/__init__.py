@@ -1,7 +1,7 @@
 """Brain and head meshes, landmarks, registration to the head frame.
 
 Frames: meshes and landmarks stay in the MRI frame (metres, RAS); ``T_head_mri`` maps
-them into the head frame of DESIGN.md. For the template (assets/brain/) the MRI frame is
+them into the head frame of docs/design.md. For the template (assets/brain/) the MRI frame is
 fsaverage's, which is the head frame when ``T_head_mri`` is the identity.
 """
 

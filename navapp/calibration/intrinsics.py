@@ -111,7 +111,7 @@ class CameraIntrinsics:
         return float(self.K[0, 0])
 
     def rig_camera_entry(self, name: str, T_world_cam: np.ndarray | None = None) -> dict:
-        """A ``rig.json`` camera entry (DESIGN.md) with these intrinsics."""
+        """A ``rig.json`` camera entry (docs/design.md) with these intrinsics."""
         return {
             "name": name,
             "width": self.width,

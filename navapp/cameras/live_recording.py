@@ -1,4 +1,4 @@
-"""Recording the live frames to a recording folder (DESIGN.md) so a session can be
+"""Recording the live frames to a recording folder (docs/design.md) so a session can be
 re-tracked offline with ``navapp track``.
 
 Why a worker thread and a short bounded buffer: writing JPEGs (and encoding the frames

@@ -1,4 +1,4 @@
-"""Recording folders (DESIGN.md): ``rig.json``, ``frames.csv``, ``<camera>/<frame:06d>.jpg|png``.
+"""Recording folders (docs/design.md): ``rig.json``, ``frames.csv``, ``<cam>/<frame:06d>.jpg|png``.
 
 The reader is forgiving where a session can still be tracked (a truncated
 ``frames.csv`` row, a missing or corrupt image: a warning that names the file,

@@ -1,7 +1,7 @@
 """One-slot latest-value hand-offs between the app's stages.
 
 Why not a queue: a stage that falls behind must see the newest value, never a backlog,
-so a slow viewer or client can never delay tracking (DESIGN.md, NaviNIBS). ``put`` never
+so a slow viewer or client can never delay tracking (docs/design.md, NaviNIBS). ``put`` never
 blocks and overwrites; ``get`` waits for a value newer than the last one it returned.
 """
 

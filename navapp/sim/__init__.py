@@ -2,7 +2,7 @@
 
 ``SimScene(preset, seed)`` gives the true rig, body poses, camera images and what each
 camera really sees; ``simulate(out_dir, preset, frames, seed)`` writes it all as a
-recording folder with ground truth under ``truth/`` (DESIGN.md).
+recording folder with ground truth under ``truth/`` (docs/design.md).
 """
 
 from navapp.sim.presets import PRESETS, SimParams, get_params

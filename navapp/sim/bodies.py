@@ -200,7 +200,7 @@ def _box(extents: Array, T: Array) -> trimesh.Trimesh:
 def figure8_coil(spec: CoilSpec) -> tuple[list[MeshPart], Array]:
     """Parts of a figure-8 coil and ``T_coil_tag`` of its tag, in the coil frame.
 
-    Coil frame (DESIGN.md): origin at the centre of the scalp-facing surface, +z into the
+    Coil frame (docs/design.md): origin at the centre of the scalp-facing surface, +z into the
     head, +x along the handle. The wings lie side by side along y; everything else is at
     z < 0. The tag sits on a plate raised on a post above the junction of the wings and
     tilted away from the handle (towards the patient's face when the handle points

@@ -51,7 +51,7 @@ class HeadTagSpec:
 
 @dataclass(frozen=True)
 class CoilSpec:
-    """Figure-8 coil body and its tag mount, in the coil frame (see DESIGN.md)."""
+    """Figure-8 coil body and its tag mount, in the coil frame (see docs/design.md)."""
 
     wing_radius_m: float = 0.035
     wing_gap_m: float = 0.002  # between the two wings along y

@@ -1,6 +1,6 @@
 """Write a synthetic session as a recording folder, with its ground truth under ``truth/``.
 
-Layout (DESIGN.md): ``rig.json`` (what a tracker may know: no extrinsics for
+Layout (docs/design.md): ``rig.json`` (what a tracker may know: no extrinsics for
 ``noextrinsics``), ``frames.csv``, ``<camera>/<frame>.jpg``, and
 ``truth/rig.json`` (the true rig), ``truth/poses.jsonl``, ``truth/visibility.jsonl``,
 ``truth/scene.json``. A scene with a scripted digitization also writes ``session.json``

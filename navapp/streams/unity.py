@@ -1,6 +1,6 @@
 """The Unity boundary: navapp's frames to Unity's, and the JSON-lines message schema.
 
-This module is the one place where a navapp pose becomes a Unity pose (DESIGN.md).
+This module is the one place where a navapp pose becomes a Unity pose (docs/design.md).
 
 navapp frames are right-handed, metres; the head frame is RAS (x right ear, y nose, z up)
 and the simulated rig's world is z up. Unity is left-handed, y up, x right, z forward.
@@ -184,7 +184,7 @@ class TargetInfo:
 
 @dataclass(slots=True)
 class Guidance:
-    """Errors of the coil against the active target (navapp's definitions, DESIGN.md)."""
+    """Errors of the coil against the active target (navapp's definitions, docs/design.md)."""
 
     valid: bool
     distance_mm: float
