@@ -1,4 +1,4 @@
-"""`navapp demo | run | simulate | track | bench`: the command line.
+"""`navapp demo | run | simulate | track | register | calibrate | print-tags | bench ...`.
 
 Errors a user can fix (a bad rig.json, a missing folder, an output that cannot be
 written) print one line naming the file and field, and exit with status 2; no traceback.
@@ -233,7 +233,11 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=_cmd_demo)
 
     r = sub.add_parser("run", help="run the system on the cameras of a site configuration")
-    r.add_argument("--config", required=True, help="site.toml: rig, cameras, anatomy, session")
+    r.add_argument(
+        "--config",
+        required=True,
+        help="site.toml: rig, cameras, session, registration, devices (docs/site.example.toml)",
+    )
     _add_serve_options(r)
     r.set_defaults(func=_cmd_run)
 
