@@ -558,11 +558,9 @@ class NavApp:
         self._changed("registration")
         return r.to_json()
 
-    def compute_registration(self) -> dict:
-        return self._set_candidate(self._solve_registration(*self._registration_points()))
-
-    async def compute_registration_async(self) -> dict:
-        """``compute_registration`` from a request: the ICP runs on a worker, not the loop."""
+    async def compute_registration(self) -> dict:
+        """The candidate registration from the digitized points: the ICP runs on a worker,
+        so the app's loop (tracking hand-offs, requests) never waits for it."""
         points = self._registration_points()
         loop = asyncio.get_running_loop()
         solved = await loop.run_in_executor(self.request_pool, self._solve_registration, *points)

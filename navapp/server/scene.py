@@ -348,7 +348,7 @@ class SceneView:
                         float(v["square_mm"]) / 1e3,
                         float(v["marker_mm"]) / 1e3 if v["board"] == "charuco" else None,
                     )  # fmt: skip
-                    steps.start_intrinsics(str(v["camera"]), spec)
+                    await steps.begin_intrinsics(str(v["camera"]), spec)
                 elif action == "intrinsics/calibrate":
                     st = await steps.calibrate_intrinsics()
                     self._notify(client, "Calibrated", (st.result or [""])[-1])
@@ -473,14 +473,22 @@ class SceneView:
         self._guard(client, self.app.add_target_label, label)
 
     def _reg(self, action: str, arg: str | None, client: Any) -> None:
+        if action == "compute":  # the ICP runs on a worker: the app's loop never waits
+            self.app.spawn(self._compute_registration(client), "registration")
+            return
         fn = {
             "fiducial": lambda: self.app.digitize_fiducial(arg),
             "scalp": self.app.collect_scalp_point,
-            "compute": self.app.compute_registration,
             "accept": self.app.accept_registration,
             "clear": self.app.clear_points,
         }[action]
         self._guard(client, fn)
+
+    async def _compute_registration(self, client: Any) -> None:
+        try:
+            await self.app.compute_registration()
+        except AppError as e:
+            self._notify(client, "Not done", str(e), error=True)
 
     def _on_app_change(self, what: str) -> None:
         if what == "targets":

@@ -303,7 +303,7 @@ async def registration(request: web.Request) -> web.Response:
     elif action == "scalp":
         app.collect_scalp_point()
     elif action == "compute":
-        await app.compute_registration_async()
+        await app.compute_registration()
     elif action == "accept":
         app.accept_registration()
     elif action == "clear":
