@@ -29,7 +29,16 @@ active}; ``target_renamed`` {id, name}; ``target_deleted`` {id, active}; ``targe
 ``rig`` {sha256, cameras, files} (the rig in use, copied to ``rig.json`` with its calibration
 files under ``calibrations/``); ``fiducial`` {name, point_head} and ``scalp_point``
 {point_head} (the registration workflow's digitized points, kept before acceptance);
-``points_cleared`` {} (the operator starts digitizing again; an accepted registration stays).
+``points_cleared`` {} (the operator starts digitizing again; an accepted registration stays);
+``target_thresholds`` {id, thresholds} (a target's own on-target limits, the whole set, or
+null for the defaults); ``target_pending`` {target, near} (a clicked point awaiting the
+operator's confirmation, with its nearest 10-10 label; a new one replaces it) and
+``target_pending_cancelled`` {}; a ``target_added`` with ``"pending": true`` is the pending
+target confirmed. ``undo`` {undoes, kind, id, ...} reverts the last undoable change (a
+rename, a delete, a thresholds edit; at most ``UNDO_DEPTH`` kept), naming the record it
+undoes and carrying what it restores (``name``; ``thresholds``; ``target``, ``index`` and
+``active`` for a delete), so it replays without re-deriving anything. Older journals have
+none of these kinds and replay as before.
 ``active`` is the active target after the change, so replay never re-derives app policy.
 
 Exports (targets/pulses as CSV and JSON) follow the columns of Brainsight and Localite
@@ -58,7 +67,7 @@ import numpy as np
 
 from navapp import atomicio
 from navapp.geometry import quat_wxyz_from_R, transform_points
-from navapp.targeting import StimulationEvent, Target, text_problem
+from navapp.targeting import OnTargetThresholds, StimulationEvent, Target, text_problem
 
 FORMAT = "navapp-session/1"
 JOURNAL = "session.jsonl"
@@ -82,7 +91,12 @@ KINDS = (
     "fiducial",
     "scalp_point",
     "points_cleared",
+    "target_thresholds",
+    "target_pending",
+    "target_pending_cancelled",
+    "undo",
 )
+UNDO_DEPTH = 20  # undoable changes kept (renames, deletes, thresholds edits)
 RIG = "rig.json"
 CALIBRATIONS = "calibrations"
 
@@ -182,6 +196,33 @@ class PulseRecord:
     event: StimulationEvent
 
 
+@dataclass(frozen=True, eq=False)
+class PendingTarget:
+    """A clicked target the operator has not confirmed yet, and its nearest 10-10 label.
+    It is no target: not listed, not streamed, never active."""
+
+    target: Target
+    near: str | None
+
+    def to_json(self) -> dict:
+        return {"target": self.target.to_json(), "near": self.near}
+
+    @classmethod
+    def from_json(cls, d: dict) -> PendingTarget:
+        near = d.get("near")
+        return cls(Target.from_json(d["target"]), None if near is None else str(near))
+
+
+@dataclass(frozen=True)
+class Undoable:
+    """What undoing the change journalled as record ``seq`` restores (see ``undo``)."""
+
+    seq: int
+    kind: str
+    tid: str
+    restore: dict
+
+
 @dataclass
 class SessionState:
     """What a journal replays into; ``problems`` are one-line reports of skipped lines."""
@@ -199,6 +240,8 @@ class SessionState:
     problems: list[str] = field(default_factory=list)
     missing_records: int | None = 0  # records written but not in the journal; None: unknown
     bad_lines: int = 0
+    pending: PendingTarget | None = None
+    undo_stack: list[Undoable] = field(default_factory=list)
 
     @property
     def restored(self) -> bool:
@@ -226,23 +269,20 @@ class SessionState:
                 raise ValueError(f"active target {active!r} does not exist")
             self.targets[tid] = target
             self.active_id = active
+            if d.get("pending"):
+                self.pending = None
             if tid[1:].isdigit():
                 self.next_id = max(self.next_id, int(tid[1:]) + 1)
         elif kind == "target_renamed":
             t = self._target(d["id"])
-            self.targets[d["id"]] = Target(
-                str(d["name"]),
-                t.point_mri,
-                t.entry_mri,
-                t.axis_mri,
-                t.handle_mri,
-                t.normal_mri,
-                t.source,
-            )
+            self._undoable(rec, "target_renamed", d["id"], {"name": t.name})
+            self.targets[d["id"]] = t.renamed(str(d["name"]))
         elif kind == "target_deleted":
-            self._target(d["id"])
+            t = self._target(d["id"])
             if d.get("active") == d["id"]:
                 raise ValueError(f"deleted target {d['id']!r} cannot stay active")
+            before = {"target": t.to_json(), "index": list(self.targets).index(d["id"])}
+            self._undoable(rec, "target_deleted", d["id"], before | {"active": self.active_id})
             self._activate(d.get("active"))
             del self.targets[d["id"]]
         elif kind == "target_activated":
@@ -264,6 +304,42 @@ class SessionState:
         elif kind == "points_cleared":
             self.fiducials_head.clear()
             self.scalp_points_head.clear()
+        elif kind == "target_thresholds":
+            t = self._target(d["id"])
+            th = None if t.thresholds is None else t.thresholds.to_json()
+            self._undoable(rec, "target_thresholds", d["id"], {"thresholds": th})
+            self.targets[d["id"]] = t.with_thresholds(_thresholds(d.get("thresholds")))
+        elif kind == "target_pending":
+            self.pending = PendingTarget.from_json(d)
+        elif kind == "target_pending_cancelled":
+            self.pending = None
+        elif kind == "undo":
+            self._undo(d)
+
+    def _undoable(self, rec: dict, kind: str, tid: str, restore: dict) -> None:
+        self.undo_stack.append(Undoable(int(rec["seq"]), kind, str(tid), restore))
+        del self.undo_stack[:-UNDO_DEPTH]
+
+    def _undo(self, d: dict) -> None:
+        """Restore what an ``undo`` record carries; it leaves the undo stack."""
+        kind, tid = d["kind"], str(d["id"])
+        if kind == "target_renamed":
+            self.targets[tid] = self._target(tid).renamed(str(d["name"]))
+        elif kind == "target_thresholds":
+            self.targets[tid] = self._target(tid).with_thresholds(_thresholds(d["thresholds"]))
+        elif kind == "target_deleted":
+            if tid in self.targets:
+                raise ValueError(f"target {tid} is not deleted")
+            items = list(self.targets.items())
+            items.insert(int(d["index"]), (tid, Target.from_json(d["target"])))
+            active = d.get("active")
+            if active is not None and active != tid and active not in self.targets:
+                raise ValueError(f"active target {active!r} does not exist")
+            self.targets = dict(items)
+            self.active_id = active
+        else:
+            raise ValueError(f"cannot undo a {kind} record")
+        self.undo_stack = [u for u in self.undo_stack if u.seq != d["undoes"]]
 
     def _target(self, tid: Any) -> Target:
         if tid not in self.targets:
@@ -274,6 +350,10 @@ class SessionState:
         if tid is not None and tid not in self.targets:
             raise ValueError(f"active target {tid!r} does not exist")
         self.active_id = tid
+
+
+def _thresholds(v: Any) -> OnTargetThresholds | None:
+    return None if v is None else OnTargetThresholds.from_json(v)
 
 
 def _point3(v: Any) -> np.ndarray:
@@ -521,6 +601,31 @@ class Session:
 
     def target_activated(self, tid: str | None) -> None:
         self._append("target_activated", {"id": tid})
+
+    def target_confirmed(self, tid: str, target: Target, active: str | None) -> None:
+        """The pending target, confirmed (maybe renamed), becomes target ``tid``."""
+        data = {"id": tid, "target": target.to_json(), "active": active, "pending": True}
+        self._append("target_added", data)
+
+    def target_thresholds(self, tid: str, thresholds: OnTargetThresholds | None) -> None:
+        th = None if thresholds is None else thresholds.to_json()
+        self._append("target_thresholds", {"id": tid, "thresholds": th})
+
+    def target_pending(self, pending: PendingTarget) -> None:
+        self._append("target_pending", pending.to_json())
+
+    def pending_cancelled(self) -> None:
+        self._append("target_pending_cancelled", {})
+
+    def undo(self, active: str | None) -> Undoable:
+        """Undo the last undoable change; ``active``: the active target after it (a
+        restored target may become active again). Returns what was undone."""
+        if not self.state.undo_stack:
+            raise SessionError("nothing to undo")
+        u = self.state.undo_stack[-1]
+        extra = {"active": active} if u.kind == "target_deleted" else {}
+        self._append("undo", {"undoes": u.seq, "kind": u.kind, "id": u.tid} | u.restore | extra)
+        return u
 
     def registration_set(self, reg: Registration) -> None:
         self._append("registration", reg.to_json())

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 import unicodedata
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
@@ -240,7 +240,9 @@ class Target:
 
     ``axis_mri``: desired coil +z (unit, from ``entry_mri`` towards ``point_mri``);
     ``handle_mri``: desired coil +x (unit, orthogonal to the axis); ``normal_mri``: outward
-    cortex normal at the point; ``source``: how it was made ("eeg:F3", "cortex", ...).
+    cortex normal at the point; ``source``: how it was made ("eeg:F3", "cortex", ...);
+    ``thresholds``: its own on-target limits (None: the navigator's defaults), e.g. wider
+    for a target under thick hair or a deep one.
     """
 
     name: str
@@ -250,6 +252,13 @@ class Target:
     handle_mri: np.ndarray
     normal_mri: np.ndarray
     source: str = "cortex"
+    thresholds: OnTargetThresholds | None = None
+
+    def renamed(self, name: str) -> Target:
+        return replace(self, name=name)
+
+    def with_thresholds(self, thresholds: OnTargetThresholds | None) -> Target:
+        return replace(self, thresholds=thresholds)
 
     def in_head(self, T_head_mri: np.ndarray | None = None) -> TargetInHead:
         """The target in the head frame; directions follow a scaled registration too."""
@@ -276,10 +285,12 @@ class Target:
             "handle_mri": as_list(self.handle_mri),
             "normal_mri": as_list(self.normal_mri),
             "source": self.source,
+            "thresholds": None if self.thresholds is None else self.thresholds.to_json(),
         }
 
     @classmethod
     def from_json(cls, d: dict) -> Target:
+        th = d.get("thresholds")
         return cls(
             str(d["name"]),
             *(
@@ -287,6 +298,7 @@ class Target:
                 for k in ("point_mri", "entry_mri", "axis_mri", "handle_mri", "normal_mri")
             ),
             source=str(d.get("source", "cortex")),
+            thresholds=None if th is None else OnTargetThresholds.from_json(th),
         )
 
 
@@ -414,6 +426,12 @@ def text_problem(text: str, field: str, max_chars: int = MAX_NAME_CHARS) -> str 
     return None
 
 
+def default_target_name(number: int, near_label: str | None) -> str:
+    """``target 3 (near C3)``: says roughly where it is, and cannot be taken for an
+    electrode the way ``T5`` (the old 10-20 name of P7) could."""
+    return f"target {number}" + (f" (near {near_label})" if near_label else "")
+
+
 def target_from_label(
     anatomy: Anatomy, label: str, name: str | None = None, *, handle_angle_deg: float = 45.0
 ) -> Target:
@@ -536,14 +554,54 @@ def guidance_errors(
     )
 
 
+class ThresholdsError(ValueError):
+    """On-target thresholds that cannot be used; one line naming the field."""
+
+
+# Largest limits accepted: beyond them "on target" would say nothing (a coil 30 mm or 45
+# degrees off stimulates elsewhere). 180 degrees of twist ignores the handle (round coils).
+THRESHOLD_MAX = {"distance_mm": 30.0, "tilt_deg": 45.0, "handle_deg": 180.0}
+GAP_MAX_MM = 30.0  # a coil 30 mm off the scalp (or "inside" it) is a registration problem
+DWELL_MAX_S = 10.0
+THRESHOLD_PAIRS = ("distance_mm", "tilt_deg", "handle_deg")
+THRESHOLD_GAPS = ("gap_on_mm", "gap_off_mm")
+THRESHOLD_DWELLS = ("dwell_on_s", "dwell_off_s")
+THRESHOLD_FIELDS = THRESHOLD_PAIRS + THRESHOLD_GAPS + THRESHOLD_DWELLS
+
+
+def _real(v: object) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _pair(v: object, field: str) -> tuple[float, float]:
+    if not isinstance(v, list | tuple) or len(v) != 2 or not all(_real(x) for x in v):
+        shown = repr(v)
+        shown = shown if len(shown) <= 40 else shown[:37] + "..."
+        raise ThresholdsError(f"thresholds.{field}: expected two finite numbers, got {shown}")
+    return float(v[0]), float(v[1])
+
+
 @dataclass(frozen=True)
 class OnTargetThresholds:
     """Enter/leave limits of the on-target state (hysteresis) and dwell times.
 
-    Each pair is (enter when within, leave when beyond). The defaults sit between
-    NaviNIBS (1/1.5 mm, 2-4/3-6 deg, dwell 0.5 s on, 0.1 s off) and InVesalius (3 mm,
-    3 deg), allowing for webcam tracking of a few tenths of a millimetre to a millimetre.
-    ``gap_on_mm`` / ``gap_off_mm``: allowed coil-to-scalp range (hair, registration).
+    Each pair is (enter when within, leave when beyond): the gap between them keeps the
+    state from flickering with tracking noise. Why the defaults:
+
+    - ``distance_mm`` (2, 3): between NaviNIBS (1 / 1.5 mm) and InVesalius (3 mm); the
+      webcam tracking is good to a few tenths of a millimetre to a millimetre, so a
+      1 mm limit would be noise, and the motor hotspot is ~5-10 mm across.
+    - ``tilt_deg`` (3, 5): NaviNIBS uses 2-4 / 3-6, InVesalius 3; a few degrees of tilt
+      moves the field's peak by about a millimetre at cortex depth.
+    - ``handle_deg`` (5, 8): the induced current's direction matters less than its place
+      (MEPs change little within ~10 degrees of the optimum).
+    - ``gap_on_mm`` (-2, 4) / ``gap_off_mm`` (-4, 6): the coil-to-scalp range allowed for
+      hair and the registration's ~2 mm scalp fit; negative is "inside" the scalp.
+    - ``dwell_on_s`` 0.5 / ``dwell_off_s`` 0.1 (NaviNIBS): on only once held still, off
+      at once when the coil leaves.
+
+    Errors are one line naming the field (``thresholds.tilt_deg: ...``): they answer
+    ``PATCH /api/targets/{id}`` as they are.
     """
 
     distance_mm: tuple[float, float] = (2.0, 3.0)
@@ -555,19 +613,68 @@ class OnTargetThresholds:
     dwell_off_s: float = 0.1
 
     def __post_init__(self) -> None:
-        for name in ("distance_mm", "tilt_deg", "handle_deg"):
-            enter, leave = getattr(self, name)
-            if not 0 <= enter <= leave:
-                raise ValueError(
-                    f"on-target {name}: need 0 <= enter <= leave, got {(enter, leave)}"
+        for name in THRESHOLD_PAIRS:
+            self._check_pair(name, *_pair(getattr(self, name), name))
+        for name in THRESHOLD_GAPS:
+            lo, hi = _pair(getattr(self, name), name)
+            if lo > hi:
+                raise ThresholdsError(f"thresholds.{name}: low {lo:g} must not exceed high {hi:g}")
+            if max(abs(lo), abs(hi)) > GAP_MAX_MM:
+                raise ThresholdsError(
+                    f"thresholds.{name}: [{lo:g}, {hi:g}] reaches beyond +-{GAP_MAX_MM:g} mm"
                 )
-        if not (self.gap_off_mm[0] <= self.gap_on_mm[0] <= self.gap_on_mm[1] <= self.gap_off_mm[1]):
-            raise ValueError(
-                f"on-target gap: the enter range {self.gap_on_mm} must lie "
-                f"inside the leave range {self.gap_off_mm}"
+        (on_lo, on_hi), (off_lo, off_hi) = self.gap_on_mm, self.gap_off_mm
+        if not (off_lo <= on_lo and on_hi <= off_hi):
+            raise ThresholdsError(
+                f"thresholds.gap_on_mm: [{on_lo:g}, {on_hi:g}] must lie inside "
+                f"gap_off_mm [{off_lo:g}, {off_hi:g}]"
             )
-        if self.dwell_on_s < 0 or self.dwell_off_s < 0:
-            raise ValueError("on-target dwell times must be >= 0")
+        for name in THRESHOLD_DWELLS:
+            v = getattr(self, name)
+            if not _real(v) or not 0.0 <= v <= DWELL_MAX_S:
+                raise ThresholdsError(
+                    f"thresholds.{name}: expected seconds from 0 to {DWELL_MAX_S:g}, got {v!r:.40}"
+                )
+
+    @staticmethod
+    def _check_pair(name: str, enter: float, leave: float) -> None:
+        unit = name.rsplit("_", 1)[1]
+        if enter < 0:
+            raise ThresholdsError(f"thresholds.{name}: enter {enter:g} must be >= 0")
+        if enter > leave:
+            raise ThresholdsError(
+                f"thresholds.{name}: enter {enter:g} must not exceed leave {leave:g}"
+            )
+        if leave > THRESHOLD_MAX[name]:
+            raise ThresholdsError(
+                f"thresholds.{name}: leave {leave:g} is above the {THRESHOLD_MAX[name]:g} "
+                f"{unit} allowed"
+            )
+
+    def to_json(self) -> dict:
+        return {k: list(v) if k not in THRESHOLD_DWELLS else v for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_json(cls, d: object, base: OnTargetThresholds | None = None) -> OnTargetThresholds:
+        """Thresholds from JSON, each field optional (taken from ``base``, else the
+        defaults): a partial update. ``ThresholdsError`` names the first bad field."""
+        if not isinstance(d, dict):
+            raise ThresholdsError('thresholds: expected an object such as {"tilt_deg": [3, 5]}')
+        unknown = [k for k in d if k not in THRESHOLD_FIELDS]
+        if unknown:
+            raise ThresholdsError(
+                f"thresholds.{str(unknown[0])[:40]}: unknown field (known: "
+                f"{', '.join(THRESHOLD_FIELDS)})"
+            )
+        values = asdict(base or cls())
+        for k, v in d.items():
+            if k in THRESHOLD_DWELLS:
+                if not _real(v):
+                    raise ThresholdsError(f"thresholds.{k}: expected seconds, got {v!r:.40}")
+                values[k] = float(v)
+            else:
+                values[k] = _pair(v, k)
+        return cls(**values)
 
     def inside(self, e: GuidanceErrors) -> bool:
         return (

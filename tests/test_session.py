@@ -305,8 +305,9 @@ def test_sigkill_while_pulsing_loses_at_most_the_pulse_in_flight(tmp_path: Path)
         assert code == 201
         tid = body["id"]
         assert demo.call(f"/api/targets/{tid}", {"name": "right M1 (hotspot)"}, "PATCH")[0] == 200
-        assert demo.call("/api/targets", {"label": "Fz", "name": "gone"}, "POST")[0] == 201
-        gone = demo.call("/api/targets")[1]["active"]
+        code, body = demo.call("/api/targets", {"label": "Fz", "name": "gone"}, "POST")
+        assert code == 201
+        gone = body["id"]  # adding a target does not make it active (an explicit choice)
         assert demo.call(f"/api/targets/{gone}", None, "DELETE")[0] == 200
         csv_text = "name,point_mri_x_mm,point_mri_y_mm,point_mri_z_mm\nimported,-40,-20,55\n"
         code, body = demo.call("/api/targets/import", csv_text.encode(), "POST")

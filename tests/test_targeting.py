@@ -212,7 +212,7 @@ def test_on_target_does_not_flicker_and_drops_when_untracked() -> None:
         _errors(1.0, hit=False), 0.0
     )  # nearest-point fallback is never on target
     for bad in [dict(distance_mm=(3.0, 2.0)), dict(gap_on_mm=(-5.0, 4.0)), dict(dwell_on_s=-1.0)]:
-        with pytest.raises(ValueError, match="on-target"):
+        with pytest.raises(ValueError, match="thresholds"):
             OnTargetThresholds(**bad)
 
 

@@ -8,6 +8,8 @@ the identity.
 
 from __future__ import annotations
 
+import functools
+import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -174,6 +176,17 @@ class Anatomy:
             )
         return self.eeg_mri[found].copy()
 
+    def nearest_eeg_label(self, point_mri: np.ndarray) -> str | None:
+        """The 10-10 position nearest a point (MRI frame), to say where a target is; None
+        when the anatomy has none of them. 10-10, not 10-05: its names are the ones
+        clinicians know (``C3``, ``FC3``), the 10-05 ones (``FCC3h``) are read as typos."""
+        names = [k for k in ten_ten_labels() if k in self.eeg_mri]
+        if not names:
+            return None
+        pos = np.array([self.eeg_mri[k] for k in names])
+        d = np.linalg.norm(pos - np.asarray(point_mri, float).reshape(1, 3), axis=1)
+        return names[int(np.argmin(d))]
+
     def mri_from_head(self, T_head_mri: np.ndarray) -> np.ndarray:
         """``inv(T_head_mri)`` (which may carry a scale), cached for the per-frame path."""
         T = np.asarray(T_head_mri, dtype=float)
@@ -189,6 +202,14 @@ class Anatomy:
         from navapp.targeting import stimulation_point
 
         return stimulation_point(self, T_head_coil, T_head_mri)
+
+
+@functools.cache
+def ten_ten_labels() -> tuple[str, ...]:
+    """The 10-10 labels (Oostenveld and Praamstra 2001), as listed in the template's
+    ``landmarks.json`` (``eeg_1010``)."""
+    data = json.loads((TEMPLATE_DIR / "landmarks.json").read_text())
+    return tuple(str(k) for k in data["eeg_1010"])
 
 
 def _surface_name(path: Path, i: int) -> str:

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import itertools
 import tempfile
 import threading
 import time
@@ -39,14 +38,24 @@ from navapp.server.calibrate import CalibrationSteps
 from navapp.server.errors import AppError, NotFoundError
 from navapp.server.live import LiveNavigator, NavState, mri_ray
 from navapp.server.mailbox import Broadcast, Mailbox
-from navapp.session import Registration, Session, TargetImportError, read_targets_csv
+from navapp.session import (
+    PendingTarget,
+    Registration,
+    Session,
+    SessionError,
+    TargetImportError,
+    read_targets_csv,
+)
 from navapp.targeting import (
     FAR_M,
     MAX_NAME_CHARS,
     MAX_TARGET_OFFSET_MM,
+    OnTargetThresholds,
     StimulationEvent,
     Target,
+    ThresholdsError,
     cortex_offset_problem,
+    default_target_name,
     stimulation_event,
     target_from_cortex_point,
     target_from_label,
@@ -56,6 +65,7 @@ from navapp.targeting import (
 MAX_LABEL_CHARS = 16  # EEG positions: "C3", "FCC3h"
 MAX_PULSE_LABEL_CHARS = 200
 MAX_IMPORT_TARGETS = 500
+MAX_NUDGE_MM = 20.0  # a pending target is adjusted in small steps; farther: click again
 
 
 class Source(Protocol):
@@ -185,9 +195,6 @@ class NavApp:
         self.registration = RegistrationFlow(
             source="given" if T_head_mri is not None else "identity"
         )
-        self.targets: dict[str, Target] = {}
-        self.active_id: str | None = None
-        self._ids = itertools.count(1)
         self.pulses: list[StimulationEvent] = []
         self.frames: Mailbox[FrameSet] = Mailbox()
         self.states: Broadcast[NavState] = Broadcast()
@@ -239,9 +246,6 @@ class NavApp:
     def _restore(self) -> None:
         """Take up what the session journal holds: a restart continues the session."""
         st = self.session.state
-        self.targets = dict(st.targets)
-        self.active_id = st.active_id
-        self._ids = itertools.count(st.next_id)
         self.pulses = [p.event for p in st.pulses]
         if st.registration is not None:
             r = st.registration
@@ -342,12 +346,26 @@ class NavApp:
     def state(self) -> NavState | None:
         return self.states.latest
 
-    def _add(self, target: Target, activate: bool = True) -> str:
-        tid = f"t{next(self._ids)}"
-        active = tid if activate or self.active_id is None else self.active_id
+    @property
+    def targets(self) -> dict[str, Target]:
+        """The targets as the journal holds them: one source of truth, so what a restart
+        replays is what the app shows."""
+        return self.session.state.targets
+
+    @property
+    def active_id(self) -> str | None:
+        return self.session.state.active_id
+
+    @property
+    def pending(self) -> PendingTarget | None:
+        """The clicked target awaiting confirmation (never listed, streamed nor active)."""
+        return self.session.state.pending
+
+    def _add(self, target: Target, activate: bool = False) -> str:
+        """Add a target; it becomes active only when asked (an explicit choice)."""
+        tid = f"t{self.session.state.next_id}"
+        active = tid if activate else self.active_id
         self.session.target_added(tid, target, active)  # on disk before it is shown
-        self.targets[tid] = target
-        self.active_id = active
         self._changed("targets")
         return tid
 
@@ -360,9 +378,10 @@ class NavApp:
             raise AppError(str(e)) from None
         return self._add(t)
 
-    def add_target_mri(self, point_mri: np.ndarray, name: str | None = None) -> str:
+    def _cortex_target(self, point_mri: np.ndarray, name: str | None) -> Target:
         """A target at the cortex point nearest ``point_mri`` (metres, MRI frame); refused
-        when that is more than ``max_target_offset_mm`` away (mistaken units or frame)."""
+        when that is more than ``max_target_offset_mm`` away (mistaken units or frame).
+        Without a name: ``target N (near C3)``."""
         p = np.asarray(point_mri, float).reshape(3)
         if not np.all(np.isfinite(p)):
             raise AppError("point_mri: expected 3 finite numbers")
@@ -370,9 +389,18 @@ class NavApp:
         if problem:
             raise AppError(problem)
         n = _checked_text(name.strip(), "name") if name else ""
-        return self._add(
-            target_from_cortex_point(self.anatomy, p, n or f"T{len(self.targets) + 1}")
-        )
+        t = target_from_cortex_point(self.anatomy, p, n)
+        return t if n else t.renamed(self._default_name(t))
+
+    def _default_name(self, t: Target) -> str:
+        return default_target_name(self.session.state.next_id, self.near_label(t))
+
+    def near_label(self, t: Target) -> str | None:
+        """The 10-10 position nearest the target's scalp entry (where the coil sits)."""
+        return self.anatomy.nearest_eeg_label(t.entry_mri)
+
+    def add_target_mri(self, point_mri: np.ndarray, name: str | None = None) -> str:
+        return self._add(self._cortex_target(point_mri, name))
 
     def pick_cortex(self, origin_world: np.ndarray, dir_world: np.ndarray) -> np.ndarray:
         """MRI-frame cortex point under a world ray (a click), or ``AppError``."""
@@ -395,6 +423,55 @@ class NavApp:
     def add_target_ray(self, origin_world, dir_world, name: str | None = None) -> str:
         return self.add_target_mri(self.pick_cortex(origin_world, dir_world), name)
 
+    # ---- the pending target (a click, awaiting the operator) ------------------------------
+    def propose_target_mri(self, point_mri: np.ndarray) -> PendingTarget:
+        """Make (or replace) the pending target at a cortex point; nothing else changes."""
+        t = self._cortex_target(point_mri, None)
+        pending = PendingTarget(t, self.near_label(t))
+        self.session.target_pending(pending)
+        self._changed("pending")
+        return pending
+
+    def propose_target_ray(self, origin_world, dir_world) -> PendingTarget:
+        """A click on the brain: the pending target under the ray."""
+        return self.propose_target_mri(self.pick_cortex(origin_world, dir_world))
+
+    def _pending_or_error(self) -> PendingTarget:
+        if self.pending is None:
+            raise AppError("pending: there is no pending target (click on the brain first)")
+        return self.pending
+
+    def nudge_pending(self, nudge_mri_m: np.ndarray) -> PendingTarget:
+        """Move the pending target by a small step (MRI frame), back onto the cortex."""
+        step = np.asarray(nudge_mri_m, float).reshape(3)
+        if float(np.linalg.norm(step)) * 1e3 > MAX_NUDGE_MM:
+            raise AppError(f"nudge_mm: at most {MAX_NUDGE_MM:g} mm; click again to move farther")
+        return self.propose_target_mri(self._pending_or_error().target.point_mri + step)
+
+    def confirm_pending(self, name: str | None = None) -> str:
+        """The pending target becomes a target (not the active one: that is chosen)."""
+        p = self._pending_or_error()
+        n = _checked_text(name.strip(), "name") if name else ""
+        t = p.target.renamed(n or default_target_name(self.session.state.next_id, p.near))
+        tid = f"t{self.session.state.next_id}"
+        self.session.target_confirmed(tid, t, self.active_id)
+        self._changed("pending")
+        self._changed("targets")
+        return tid
+
+    def cancel_pending(self) -> None:
+        self._pending_or_error()
+        self.session.pending_cancelled()
+        self._changed("pending")
+
+    def pending_json(self) -> dict | None:
+        p = self.pending
+        if p is None:
+            return None
+        th = p.target.in_head(self.navigator.T_head_mri)
+        return {"near": p.near, "point_head": th.point_head.tolist(), **p.target.to_json()}
+
+    # ---- changes to targets ---------------------------------------------------------------
     def get_target(self, tid: str) -> Target:
         if tid not in self.targets:
             raise NotFoundError(
@@ -403,37 +480,74 @@ class NavApp:
         return self.targets[tid]
 
     def rename_target(self, tid: str, name: str) -> None:
-        t = self.get_target(tid)
+        self.get_target(tid)
         name = _checked_text(str(name).strip(), "name")
         if not name:
             raise AppError("name: a target name cannot be empty")
         self.session.target_renamed(tid, name)
-        self.targets[tid] = Target(
-            name, t.point_mri, t.entry_mri, t.axis_mri, t.handle_mri, t.normal_mri, t.source
-        )
         self._changed("targets")
 
+    def set_thresholds(self, tid: str, patch: dict | None) -> Target:
+        """A target's own on-target limits: ``patch`` changes the given fields of what it
+        uses now (its own, else the defaults); None goes back to the defaults."""
+        t = self.get_target(tid)
+        th = None
+        if patch is not None:
+            try:
+                th = OnTargetThresholds.from_json(patch, self.thresholds_for(t))
+            except ThresholdsError as e:
+                raise AppError(str(e)) from None
+        self.session.target_thresholds(tid, th)
+        self._changed("targets")
+        return self.targets[tid]
+
+    def thresholds_for(self, target: Target | None) -> OnTargetThresholds:
+        """The limits guidance uses for ``target``: its own, else the navigator's."""
+        return self.navigator.thresholds_for(target)
+
     def delete_target(self, tid: str) -> None:
+        """Delete a target; deleting the active one leaves none active (never another
+        target chosen for the operator)."""
         self.get_target(tid)
-        active = self.active_id
-        if active == tid:
-            active = next((k for k in self.targets if k != tid), None)
+        active = None if self.active_id == tid else self.active_id
         self.session.target_deleted(tid, active)
-        del self.targets[tid]
-        self.active_id = active
         self._changed("targets")
 
     def set_active(self, tid: str | None) -> None:
         if tid is not None:
             self.get_target(tid)
         self.session.target_activated(tid)
-        self.active_id = tid
         self._changed("targets")
+
+    def undo(self) -> dict:
+        """Undo the last rename, delete or thresholds edit (journalled, replayed alike). A
+        target restored from deletion is active again only if it was and none is now."""
+        stack = self.session.state.undo_stack
+        if not stack:
+            raise AppError("undo: nothing to undo")
+        u = stack[-1]
+        active = self.active_id
+        if u.kind == "target_deleted" and active is None and u.restore.get("active") == u.tid:
+            active = u.tid
+        try:
+            self.session.undo(active)
+        except SessionError as e:
+            raise AppError(f"undo: {e}") from None
+        self._changed("targets")
+        return {"undone": u.kind, "id": u.tid, **self.targets_json()}
+
+    def undo_json(self) -> dict | None:
+        """What ``undo`` would revert now, or None."""
+        stack = self.session.state.undo_stack
+        return None if not stack else {"kind": stack[-1].kind, "id": stack[-1].tid}
 
     def targets_json(self) -> dict:
         return {
             "active": self.active_id,
             "targets": [{"id": k, **t.to_json()} for k, t in self.targets.items()],
+            "pending": self.pending_json(),
+            "default_thresholds": self.navigator.default_thresholds.to_json(),
+            "undo": self.undo_json(),
         }
 
     async def import_targets_csv(self, text: str, where: str = "targets.csv") -> list[str]:
@@ -637,6 +751,11 @@ class NavApp:
         return {"recording": False, "last": self.last_recording}
 
     # ---- status -------------------------------------------------------------------------
+    def _navigation_json(self, st: NavState) -> dict:
+        """The frame's status with the limits its on-target state was judged by."""
+        th = self.thresholds_for(st.target).to_json() if st.target is not None else None
+        return st.status_json() | {"thresholds": th}
+
     def status_json(self) -> dict:
         st = self.state
         src = self.source.status()
@@ -662,7 +781,7 @@ class NavApp:
             "frames_dropped": self.frames.dropped,
             "cameras": cams,
             "bodies": bodies,
-            "navigation": None if st is None else st.status_json(),
+            "navigation": None if st is None else self._navigation_json(st),
             "registration": self.registration.to_json()
             | {"T_head_mri": self.navigator.T_head_mri.tolist()},
             "targets": self.targets_json(),

@@ -18,7 +18,7 @@ from navapp.netaddr import is_loopback
 from navapp.server.app import NavApp
 from navapp.server.web import Server, new_token, self_signed_context
 from navapp.streams import StreamHub
-from navapp.targeting import OnTargetMonitor, OnTargetThresholds, Target
+from navapp.targeting import OnTargetThresholds, Target
 
 DEMO_TARGETS = ("C3", "F3")
 
@@ -62,8 +62,8 @@ def demo_app(
         app.set_active(next(iter(app.targets), None))
     # The simulated head is an ellipsoid that the template scalp fits to ~2 mm only, so the
     # coil resting on it sits up to ~3 mm "inside" the registered scalp: widen the gap band.
-    app.navigator.monitor = OnTargetMonitor(
-        OnTargetThresholds(gap_on_mm=(-4.0, 4.0), gap_off_mm=(-6.0, 6.0))
+    app.navigator.default_thresholds = OnTargetThresholds(
+        gap_on_mm=(-4.0, 4.0), gap_off_mm=(-6.0, 6.0)
     )
     return app
 

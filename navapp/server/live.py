@@ -22,6 +22,7 @@ from navapp.navigation import Navigator
 from navapp.targeting import (
     GuidanceErrors,
     OnTargetMonitor,
+    OnTargetThresholds,
     StimulationPoint,
     StimulationUncertainty,
     Target,
@@ -122,17 +123,34 @@ class LiveNavigator:
         anatomy: Anatomy,
         T_head_mri: np.ndarray | None = None,
         executor: Executor | None = None,
+        thresholds: OnTargetThresholds | None = None,
     ) -> None:
         self.rig = rig
         self.anatomy = anatomy
         self.tracker = Tracker(rig, executor=executor)
         self.nav = Navigator(anatomy, None if T_head_mri is None else np.asarray(T_head_mri, float))
-        self.monitor = OnTargetMonitor()
+        # The limits of a target without its own (the demo widens the gap band).
+        self.default_thresholds = thresholds or OnTargetThresholds()
+        self.monitor = OnTargetMonitor(self.default_thresholds)
         self._target_id: str | None = None
 
     @property
     def T_head_mri(self) -> np.ndarray:
         return self.nav.T_head_mri
+
+    def thresholds_for(self, target: Target | None) -> OnTargetThresholds:
+        """The on-target limits of ``target``: its own, else the defaults."""
+        if target is not None and target.thresholds is not None:
+            return target.thresholds
+        return self.default_thresholds
+
+    def follow(self, target: Target | None, target_id: str | None) -> None:
+        """The monitor follows the active target, the one place its limits are set: a new
+        target starts off target; an edit of the limits applies from this frame on."""
+        if target_id != self._target_id:
+            self.monitor.reset()
+            self._target_id = target_id
+        self.monitor.thresholds = self.thresholds_for(target)
 
     def use_rig(self, rig: Rig) -> None:
         """Track with a recalibrated rig (call between steps, on the tracking thread): a new
@@ -169,9 +187,7 @@ class LiveNavigator:
         res = self.tracker.process(images, fs.index, fs.timestamp_s, errors)
         nf = self.nav.update(res)
         T_hc, cov, stim, unc = nf.T_head_coil, nf.cov_head_coil, nf.stim, nf.stim_uncertainty
-        if target_id != self._target_id:
-            self.monitor.reset()
-            self._target_id = target_id
+        self.follow(target, target_id)
         err = None if target is None else guidance_errors(target, T_hc, stim, self.T_head_mri)
         on = self.monitor.update(err, fs.timestamp_s) if target is not None else False
         T_wh = res.T_world("head")

@@ -245,21 +245,79 @@ async def add_target(request: web.Request) -> web.Response:
         tid = app.add_target_ray(_vec3(data, "ray_origin"), _vec3(data, "ray_direction"), name)
     else:
         raise AppError("give one of: label, point_mri, or ray_origin with ray_direction")
+    if data.get("active") is True:
+        app.set_active(tid)
     return web.json_response({"id": tid, **app.targets[tid].to_json()}, status=201)
 
 
+def _name_field(data: dict) -> str | None:
+    """The request's ``name``, checked before anything changes (None when absent)."""
+    name = data.get("name")
+    if name is None:
+        return None
+    if not isinstance(name, str):
+        raise AppError("name: expected a string")
+    problem = text_problem(name.strip(), "name")
+    if problem:
+        raise AppError(problem)
+    return name
+
+
 async def change_target(request: web.Request) -> web.Response:
+    """PATCH: ``name``, ``thresholds`` (any of its fields, or null for the defaults) and
+    ``active: true``; all are checked before any is applied."""
     app = request.app[APP_KEY]
     tid = request.match_info["tid"]
     data = await read_json(request)
     app.get_target(tid)
-    if "name" in data:
-        if not isinstance(data["name"], str):
-            raise AppError("name: expected a string")
-        app.rename_target(tid, data["name"])
+    name = _name_field(data)
+    if name is not None and not name.strip():
+        raise AppError("name: a target name cannot be empty")
+    if "thresholds" in data:
+        app.set_thresholds(tid, data["thresholds"])  # checked in full before it is applied
+    if name is not None:
+        app.rename_target(tid, name)
     if data.get("active") is True:
         app.set_active(tid)
     return web.json_response({"id": tid, **app.targets[tid].to_json()})
+
+
+async def pending_target(request: web.Request) -> web.Response:
+    """GET: the pending target (or null). POST: make or replace it (``point_mri``, or
+    ``ray_origin`` with ``ray_direction``), or adjust it (``nudge_mm``: MRI frame, mm)."""
+    app = request.app[APP_KEY]
+    if request.method == "POST":
+        data = await read_json(request)
+        if "nudge_mm" in data:
+            app.nudge_pending(_vec3(data, "nudge_mm") * 1e-3)
+        elif "point_mri" in data:
+            app.propose_target_mri(_vec3(data, "point_mri"))
+        elif "ray_origin" in data:
+            app.propose_target_ray(_vec3(data, "ray_origin"), _vec3(data, "ray_direction"))
+        else:
+            raise AppError("give one of: point_mri, ray_origin with ray_direction, or nudge_mm")
+        return web.json_response({"pending": app.pending_json()}, status=201)
+    return web.json_response({"pending": app.pending_json()})
+
+
+async def pending_action(request: web.Request) -> web.Response:
+    """``confirm`` (optional ``name``; the target is not made active) or ``cancel``."""
+    app = request.app[APP_KEY]
+    action = request.match_info["action"]
+    data = await read_json(request)
+    if action == "confirm":
+        tid = app.confirm_pending(_name_field(data))
+        return web.json_response({"id": tid, **app.targets[tid].to_json()}, status=201)
+    if action == "cancel":
+        app.cancel_pending()
+        return web.json_response({"pending": None})
+    raise NotFoundError(f"unknown pending action {action!r:.40} (confirm, cancel)")
+
+
+async def undo_target_change(request: web.Request) -> web.Response:
+    """Undo the last rename, delete or thresholds edit."""
+    await read_json(request)
+    return web.json_response(request.app[APP_KEY].undo())
 
 
 async def delete_target(request: web.Request) -> web.Response:
@@ -733,6 +791,10 @@ def build_web_app(
     r.add_get("/api/status", status)
     r.add_get("/api/targets", list_targets)
     r.add_post("/api/targets", add_target)
+    r.add_get("/api/targets/pending", pending_target)
+    r.add_post("/api/targets/pending", pending_target)
+    r.add_post("/api/targets/pending/{action}", pending_action)
+    r.add_post("/api/targets/undo", undo_target_change)
     r.add_patch("/api/targets/{tid}", change_target)
     r.add_delete("/api/targets/{tid}", delete_target)
     r.add_post("/api/active", set_active)
