@@ -59,7 +59,13 @@ class FakeViewer:
         self.ws = await websockets.connect(
             self.url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None
         )
-        R, p = self.T[:3, :3], self.T[:3, 3]
+        await self.report(self.T)
+        asyncio.get_running_loop().create_task(self._drain())
+        return self
+
+    async def report(self, T_world_cam: np.ndarray) -> None:
+        """Send the camera pose, as a browser does when its user moves the view."""
+        R, p = T_world_cam[:3, :3], T_world_cam[:3, 3]
         msg = {
             "type": "ViewerCameraMessage",
             "wxyz": quat_wxyz_from_R(R).tolist(),
@@ -73,8 +79,6 @@ class FakeViewer:
             "up_direction": (-R[:, 1]).tolist(),
         }
         await self.ws.send(msgspec.msgpack.encode(msg))
-        asyncio.get_running_loop().create_task(self._drain())
-        return self
 
     async def _drain(self) -> None:
         async for _ in self.ws:
@@ -138,14 +142,22 @@ def test_click_on_screen_marks_target_on_cortex_under_pixel(service) -> None:
     viewer.thread.start()
     try:
         assert wait_until(
-            lambda: any(v.client.camera._state.image_height for v in scene.views.values()), 10
+            lambda: any(v.sent.get("camera_view") == "default" for v in scene.views.values()), 10
         )
         cid = next(iter(scene.views))
+        # The new client was framed on the head; the user moves the view to T.
+        viewer.thread.call(viewer.report, T)
+        assert wait_until(lambda: np.allclose(scene.views[cid].client.camera.position, T[:3, 3]))
         uv = (0.47, 0.42)
-        n_before = len(server.app.targets)
+        n_before, active = len(server.app.targets), server.app.active_id
         # State and pick in one call on the app loop: the head pose cannot change between.
-        st, tid = th.call(lambda: (server.app.state, scene.pick_screen(cid, uv)))
-        assert len(server.app.targets) == n_before + 1 and server.app.active_id == tid
+        st, pending = th.call(lambda: (server.app.state, scene.pick_screen(cid, uv)))
+        # A click proposes: no target is added and the active one stays.
+        assert len(server.app.targets) == n_before and server.app.active_id == active
+        assert server.app.pending.to_json() == pending.to_json() and pending.near is not None
+        assert pending.target.name.startswith("target ") and f"(near {pending.near})" in (
+            pending.target.name
+        )
         # Independent answer: the ray through that pixel of the viewer's pinhole camera, cast
         # by trimesh on the cortex mesh placed in the world with the same head pose.
         t = math.tan(0.8 / 2)
@@ -156,13 +168,21 @@ def test_click_on_screen_marks_target_on_cortex_under_pixel(service) -> None:
         brain.apply_transform(T_world_mri)
         locs, _, _ = brain.ray.intersects_location([T[:3, 3]], [d], multiple_hits=True)
         expected = locs[np.argmin(np.linalg.norm(locs - T[:3, 3], axis=1))]
-        got = T_world_mri[:3, :3] @ server.app.targets[tid].point_mri + T_world_mri[:3, 3]
+        got = T_world_mri[:3, :3] @ pending.target.point_mri + T_world_mri[:3, 3]
         assert np.linalg.norm(got - expected) < 1e-3
-        # A click past the head is refused with a message and adds nothing.
+        assert scene.nodes()["/head/pending"]["color"] == (200, 60, 220)
+        assert "/head/pending/label" in scene.nodes()
+        # A click past the head is refused with a message and changes nothing.
         with pytest.raises(AppError, match="missed"):
             th.call(scene.pick_screen, cid, (0.01, 0.01))
-        assert len(server.app.targets) == n_before + 1
-        # The new target is the active one: the next scene update paints it by on-target state.
+        assert server.app.pending.to_json() == pending.to_json()
+        # The operator confirms it with a name: a target, not the active one.
+        code, body = get(server, "/api/targets/pending/confirm", b'{"name": "M1 test"}', "POST")
+        assert code == 201 and body["name"] == "M1 test" and server.app.active_id == active
+        tid = body["id"]
+        assert server.app.pending is None and "/head/pending" not in scene.nodes()
+        # Chosen as the active one, the scene paints it by the on-target state.
+        assert get(server, "/api/active", json.dumps({"id": tid}).encode(), "POST")[0] == 200
         node = f"/head/targets/{tid}"
         assert wait_until(
             lambda: scene.nodes()[node].get("color") in {(40, 200, 90), (220, 50, 50)}, 5
@@ -194,6 +214,7 @@ def test_click_on_screen_marks_target_on_cortex_under_pixel(service) -> None:
             th.call(scene.set_view, cid, "AR nope")
     finally:
         viewer.thread.stop()
+        th.call(server.app.set_active, active)
 
 
 def test_virtual_camera_keeps_whole_frame() -> None:
@@ -407,3 +428,134 @@ def test_ar_frame_and_head_pose_come_from_the_same_frame_set(service) -> None:
         f"AR: {len(sends)} frames, image/pose frame mismatches {len(mismatched)}, "
         f"scene-to-image gap median {np.median(gap_ms):.2f} ms, max {max(gap_ms):.2f} ms"
     )  # the pairing is asserted above; the gap (one loop tick) is a figure, not a test
+
+
+def head_height_in_view(server: Server, camera) -> float:
+    """The head's projected height as a fraction of the viewport's height: the scalp's
+    vertices, placed by the tracked head pose, through the client's pinhole camera."""
+    st = server.app.state
+    T_world_mri = st.T_world_head @ st.T_head_mri
+    v = server.app.anatomy.scalp.vertices @ T_world_mri[:3, :3].T + T_world_mri[:3, 3]
+    T = look_at_T_world_cam(camera.position, camera.look_at, camera.up_direction)
+    p = (v - T[:3, 3]) @ T[:3, :3]
+    assert np.all(p[:, 2] > 0), "the head is not all in front of the camera"
+    y = p[:, 1] / p[:, 2] / math.tan(camera.fov / 2)  # -1..1 over the viewport height
+    return float((y.max() - y.min()) / 2)
+
+
+def test_default_view_frames_the_head_and_view_buttons_move_the_camera(service) -> None:
+    th, server = service
+    scene = server.scene
+    known = set(scene.views)
+    far = head_viewer_pose(server)
+    far[:3, 3] += 1.5 * (far[:3, 3] - server.app.state.T_world_head[:3, 3])  # far away
+    viewer = FakeViewer(f"ws://127.0.0.1:{server.port}/viser/", far, size=(1024, 768), fov=1.3)
+    viewer.thread.start()
+    try:
+        assert wait_until(lambda: set(scene.views) - known, 10)
+        cid = next(iter(set(scene.views) - known))
+        view = scene.views[cid]
+        assert wait_until(lambda: view.sent.get("camera_view") == "default", 10)
+        cam = view.client.camera
+        assert head_height_in_view(server, cam) >= 0.5
+        st = server.app.state
+        T_world_mri = st.T_world_head @ st.T_head_mri
+        R = T_world_mri[:3, :3] / np.linalg.norm(T_world_mri[:3, :3], axis=0)
+        looks = {}
+        for name, towards in [("front", [0, 1, 0]), ("left", [-1, 0, 0]),
+                              ("right", [1, 0, 0]), ("top", [0, 0, 1])]:  # fmt: skip
+            th.call(scene.set_camera_view, cid, name)
+            eye_dir = np.asarray(cam.position) - np.asarray(cam.look_at)
+            eye_dir /= np.linalg.norm(eye_dir)
+            assert eye_dir @ (R @ np.array(towards, float)) > 0.999, name
+            assert head_height_in_view(server, cam) >= 0.5, name
+            looks[name] = np.asarray(cam.position).copy()
+        assert min(np.linalg.norm(a - b) for a in looks.values() for b in looks.values()
+                   if a is not b) > 0.1  # fmt: skip
+        # Down the coil: the eye on the coil's axis, behind it, looking along +z.
+        th.call(scene.set_camera_view, cid, "coil")
+        T_wc = server.app.state.T_world_coil
+        look = np.asarray(cam.look_at) - np.asarray(cam.position)
+        assert look @ T_wc[:3, 2] / np.linalg.norm(look) > 0.99
+        offset = np.asarray(cam.position) - T_wc[:3, 3]
+        assert np.linalg.norm(np.cross(offset, T_wc[:3, 2])) < 0.02  # on the axis (moving coil)
+        with pytest.raises(AppError, match="unknown view"):
+            th.call(scene.set_camera_view, cid, "bottom")
+    finally:
+        viewer.thread.stop()
+
+
+def test_pending_confirm_cancel_undo_and_thresholds_over_the_api(service) -> None:
+    th, server = service
+    app = server.app
+
+    def call(path: str, body=None, method: str = "POST"):
+        return get(server, path, None if body is None else json.dumps(body).encode(), method)
+
+    active = app.active_id
+    c3 = next(t for t in app.targets.values())
+    # A pending target from a point, nudged, cancelled; another one confirmed unnamed.
+    code, body = call("/api/targets/pending", {"point_mri": c3.point_mri.tolist()})
+    assert code == 201 and body["pending"]["near"] and body["pending"]["name"].startswith("target")
+    assert call("/api/targets", method="GET")[1]["pending"]["near"] == body["pending"]["near"]
+    code, nudged = call("/api/targets/pending", {"nudge_mm": [0, 5, 0]})
+    assert code == 201
+    moved = np.linalg.norm(
+        np.subtract(nudged["pending"]["point_mri"], body["pending"]["point_mri"])
+    )
+    assert 0.002 < moved < 0.008  # 5 mm, back on the cortex
+    assert (
+        "nudge_mm: at most 20 mm"
+        in call("/api/targets/pending", {"nudge_mm": [0, 50, 0]})[1]["error"]
+    )
+    assert call("/api/targets/pending/cancel")[0] == 200 and app.pending is None
+    code, err = call("/api/targets/pending/confirm")
+    assert code == 400 and err["error"].startswith("pending: there is no pending target")
+    call("/api/targets/pending", {"point_mri": c3.point_mri.tolist()})
+    n = app.session.state.next_id
+    code, t = call("/api/targets/pending/confirm")
+    assert code == 201 and t["id"] == f"t{n}" and app.active_id == active
+    assert t["name"] == f"target {n} (near {body['pending']['near']})"
+    tid = t["id"]
+    # Thresholds: checked in full, one line naming the field; partial updates.
+    code, err = call(f"/api/targets/{tid}", {"thresholds": {"tilt_deg": [6, 5]}}, "PATCH")
+    assert code == 400 and err["error"] == "thresholds.tilt_deg: enter 6 must not exceed leave 5"
+    bad = {"name": "renamed", "thresholds": {"dwell_on_s": -1}}
+    assert call(f"/api/targets/{tid}", bad, "PATCH")[0] == 400
+    assert app.targets[tid].name == t["name"]  # nothing applied
+    code, got = call(f"/api/targets/{tid}", {"thresholds": {"tilt_deg": [4, 6]}}, "PATCH")
+    assert code == 200 and got["thresholds"]["tilt_deg"] == [4, 6]
+    demo_gap = app.navigator.default_thresholds.gap_on_mm
+    assert got["thresholds"]["gap_on_mm"] == list(demo_gap)  # the rest: what it used before
+    listed = call("/api/targets", method="GET")[1]
+    assert next(x for x in listed["targets"] if x["id"] == tid)["thresholds"] == got["thresholds"]
+    assert listed["undo"] == {"kind": "target_thresholds", "id": tid}
+    # The active target's limits are the status's.
+    assert call("/api/active", {"id": tid})[0] == 200
+    assert wait_until(lambda: app.state.target_id == tid)
+    nav = call("/api/status", method="GET")[1]["navigation"]
+    assert nav["target"] == tid and nav["thresholds"]["tilt_deg"] == [4, 6]
+    # Rename, delete, then undo them one by one, newest first.
+    assert call(f"/api/targets/{tid}", {"name": "left M1"}, "PATCH")[0] == 200
+    assert call(f"/api/targets/{tid}", method="DELETE")[0] == 200
+    assert app.active_id is None  # deleting the active target chooses no other
+    code, u = call("/api/targets/undo")
+    assert code == 200 and u["undone"] == "target_deleted" and u["active"] == tid
+    assert call("/api/targets/undo")[1]["undone"] == "target_renamed"
+    assert app.targets[tid].name == t["name"]
+    assert call("/api/targets/undo")[1]["undone"] == "target_thresholds"
+    assert app.targets[tid].thresholds is None
+    # What the journal replays is what the app holds.
+    from navapp.session import open_session
+
+    st = open_session(app.session_dir)
+    assert list(st.targets) == list(app.targets) and st.active_id == app.active_id
+    assert [x.to_json() for x in st.targets.values()] == [x.to_json() for x in app.targets.values()]
+    # Pending targets are no targets for the streams either.
+    from navapp.streams import unity
+
+    call("/api/targets/pending", {"point_mri": c3.point_mri.tolist()})
+    msg = th.call(lambda: unity.targets_message(app.targets, app.active_id, np.eye(4)))
+    assert app.pending.target.name not in [x.name for x in msg.targets]
+    call("/api/targets/pending/cancel")
+    th.call(app.set_active, active)

@@ -41,6 +41,7 @@ RED = (220, 50, 50)
 GREY = (120, 120, 120)
 BLUE = (60, 140, 255)
 STIM = (255, 120, 0)
+PENDING = (200, 60, 220)  # magenta: no target colour (blue, green, red) and not the stim's
 VIEW_3D = "3D"
 GUI_PERIOD_S = 0.2
 AR_HISTORY = 64
@@ -49,6 +50,25 @@ AR_HISTORY = 64
 VIEWER_PATH = "/navapp-viewer/"
 VIEWER_KEY_RE = re.compile(r"^[A-Za-z0-9_-]{1,40}$")
 MAX_SAVED_VIEWS = 256
+HEAD_FILL = 0.75  # the head's bounding sphere spans this much of the viewport's short side
+INITIAL_FOV_RAD = math.radians(75.0)  # viser's (three.js's) default vertical fov
+# Camera views of the head: (direction from the head centre to the eye, screen up), both in
+# the MRI frame (RAS: +x right, +y anterior, +z superior), so they follow the head.
+HEAD_VIEWS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
+    "default": ((-0.35, 0.75, 0.55), (0.0, 0.0, 1.0)),  # front-left, above: C3 and F3 in view
+    "front": ((0.0, 1.0, 0.0), (0.0, 0.0, 1.0)),
+    "left": ((-1.0, 0.0, 0.0), (0.0, 0.0, 1.0)),
+    "right": ((1.0, 0.0, 0.0), (0.0, 0.0, 1.0)),
+    "top": ((0.0, 0.0, 1.0), (0.0, 1.0, 0.0)),
+}
+CAMERA_VIEWS = (*HEAD_VIEWS, "coil")
+# viser's buttons are 2em (28 px) high and its inputs 26 px, with no size option: a style
+# in the panel raises every control of the page to the 44 px a finger needs (WCAG 2.5.5).
+TOUCH_CSS = (
+    "<style>.mantine-Button-root{min-height:44px;height:auto!important}"
+    ".mantine-Input-input{min-height:44px!important}"
+    ".mantine-Tabs-tab{min-height:44px}</style>"
+)
 
 
 def _wxyz(R: np.ndarray) -> np.ndarray:
@@ -83,6 +103,13 @@ def watched_point(cameras: Any) -> np.ndarray:
         A += P
         b += P @ c.T_world_cam[:3, 3]
     return np.linalg.lstsq(A, b, rcond=None)[0]
+
+
+def framing_distance_m(radius_m: float, fov_rad: float, aspect: float = 1.0) -> float:
+    """Eye-to-centre distance at which a sphere of ``radius_m`` spans ``HEAD_FILL`` of the
+    viewport's shorter side (vertical fov ``fov_rad``, width / height ``aspect``)."""
+    half = math.tan(fov_rad / 2.0) * min(1.0, aspect)
+    return radius_m / (HEAD_FILL * half)
 
 
 def frustum_fov(cam: CameraModel) -> tuple[float, float]:
@@ -139,6 +166,8 @@ class SceneView:
         self.scene_sent_s = 0.0
         self._build()
         self._build_gui()
+        self._rebuild_targets()  # those a restarted session or the demo holds already
+        self._rebuild_pending()
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
         self.server.scene.on_click()(self._on_click_event)
@@ -153,11 +182,18 @@ class SceneView:
         s = self.server.scene
         a = self.app.anatomy
         s.set_up_direction("+z")
+        v = a.scalp.vertices
+        self.head_centre_mri = (v.min(axis=0) + v.max(axis=0)) / 2.0
+        self.head_radius_m = float(np.linalg.norm(v - self.head_centre_mri, axis=1).max())
         centre = watched_point(self.rig.cameras)
-        eye = self.rig.cameras[0].T_world_cam[:3, 3]
-        eye = centre + 0.35 * (eye - centre) / np.linalg.norm(eye - centre)
+        towards = self.rig.cameras[0].T_world_cam[:3, 3] - centre
+        towards = towards / np.linalg.norm(towards) + [0.0, 0.0, 0.3]  # a little above
+        eye = centre + framing_distance_m(self.head_radius_m, INITIAL_FOV_RAD) * (
+            towards / np.linalg.norm(towards)
+        )
         self.centre = centre
-        self.server.initial_camera.position = tuple(eye + [0.0, 0.0, 0.1])
+        self.server.initial_camera.fov = INITIAL_FOV_RAD
+        self.server.initial_camera.position = tuple(eye)
         self.server.initial_camera.look_at = tuple(centre)
         self.server.initial_camera.up = (0.0, 0.0, 1.0)
         self.h["/head"] = s.add_frame("/head", show_axes=False, visible=False)
@@ -254,29 +290,15 @@ class SceneView:
     def _build_gui(self) -> None:
         g = self.server.gui
         g.configure_theme(control_width="large")
+        g.add_html(TOUCH_CSS)
         tabs = g.add_tab_group()
         with tabs.add_tab("Guidance"):
             self.gui_guidance = g.add_markdown("waiting for tracking")
             pulse = g.add_button("Log pulse (P)", color="orange")
             pulse.on_click(lambda e: self.app.call_soon(self._pulse, e.client))
+            self._build_view_buttons()
         with tabs.add_tab("Targets"):
-            g.add_markdown("Click on the brain to add a target there.")
-            self.gui_active = g.add_dropdown("Active", options=("(none)",))
-            self.gui_active.on_update(
-                lambda e: self.app.call_soon(self._choose_active, e.target.value, e.client)
-            )
-            self.gui_name = g.add_text("Name", "")
-            rename = g.add_button("Rename active")
-            rename.on_click(
-                lambda e: self.app.call_soon(self._rename, self.gui_name.value, e.client)
-            )
-            delete = g.add_button("Delete active", color="red")
-            delete.on_click(lambda e: self.app.call_soon(self._delete, e.client))
-            self.gui_label = g.add_text("10-20 label", "C3")
-            add = g.add_button("Add from label")
-            add.on_click(
-                lambda e: self.app.call_soon(self._add_label, self.gui_label.value, e.client)
-            )
+            self._build_targets_gui()
         with tabs.add_tab("Tracking"):
             self.gui_tracking = g.add_markdown("starting")
         with tabs.add_tab("Registration"):
@@ -295,7 +317,71 @@ class SceneView:
         with tabs.add_tab("Calibration"):
             self._build_calibration_gui()
         self._refresh_targets_gui()
+        self._refresh_pending_gui()
         self._refresh_registration_gui()
+
+    def _build_view_buttons(self) -> None:
+        """Front, left, right, top and down-the-coil views, for the client that asks."""
+        g = self.server.gui
+        with g.add_folder("3D view"):
+            for name in CAMERA_VIEWS[1:]:
+                label = "Down the coil" if name == "coil" else name.capitalize()
+                b = g.add_button(label)
+                b.on_click(lambda e, n=name: self.app.call_soon(self._view_button, n, e.client))
+
+    def _build_targets_gui(self) -> None:
+        g = self.server.gui
+        self.gui_pending = g.add_markdown("Click on the brain to propose a target there.")
+        self.gui_pending_name = g.add_text("New target's name", "", visible=False)
+        self.gui_confirm = g.add_button("Confirm target", color="green", visible=False)
+        self.gui_confirm.on_click(
+            lambda e: self.app.call_soon(self._confirm, self.gui_pending_name.value, e.client)
+        )
+        self.gui_cancel = g.add_button("Cancel", visible=False)
+        self.gui_cancel.on_click(
+            lambda e: self.app.call_soon(self._guard, e.client, self.app.cancel_pending)
+        )
+        self.gui_active = g.add_dropdown("Active", options=("(none)",))
+        self.gui_active.on_update(
+            lambda e: self.app.call_soon(self._choose_active, e.target.value, e.client)
+        )
+        self.gui_name = g.add_text("Name", "")
+        rename = g.add_button("Rename active")
+        rename.on_click(lambda e: self.app.call_soon(self._rename, self.gui_name.value, e.client))
+        delete = g.add_button("Delete active", color="red")
+        delete.on_click(lambda e: self.app.call_soon(self._delete, e.client))
+        self.gui_undo = g.add_button("Undo", disabled=True)
+        self.gui_undo.on_click(lambda e: self.app.call_soon(self._undo, e.client))
+        self._build_thresholds_gui()
+        self.gui_label = g.add_text("10-20 label", "C3")
+        add = g.add_button("Add from label")
+        add.on_click(lambda e: self.app.call_soon(self._add_label, self.gui_label.value, e.client))
+
+    def _build_thresholds_gui(self) -> None:
+        """The active target's on-target limits: enter/leave pairs, gap ranges, dwells."""
+        g = self.server.gui
+        fields = (
+            ("distance_mm", "Distance (mm)", 0.1),
+            ("tilt_deg", "Tilt (deg)", 0.5),
+            ("handle_deg", "Twist (deg)", 0.5),
+            ("gap_on_mm", "Gap to enter (mm)", 0.5),
+            ("gap_off_mm", "Gap to leave (mm)", 0.5),
+        )
+        self.gui_thresholds: dict[str, Any] = {}
+        with g.add_folder("On-target limits (active target)", expand_by_default=False):
+            self.gui_thresholds_note = g.add_markdown("")
+            for key, label, step in fields:
+                first, second = ("min", "max") if key.startswith("gap") else ("enter", "leave")
+                for i, part in enumerate((first, second)):
+                    h = g.add_number(f"{label} {part}", 0.0, step=step)
+                    self.gui_thresholds[f"{key}/{i}"] = h
+            for key, label in (("dwell_on_s", "Hold to turn on (s)"),
+                               ("dwell_off_s", "Hold to turn off (s)")):  # fmt: skip
+                self.gui_thresholds[key] = g.add_number(label, 0.0, step=0.05)
+            apply = g.add_button("Apply limits", color="green")
+            apply.on_click(lambda e: self.app.call_soon(self._apply_thresholds, e.client))
+            defaults = g.add_button("Use the default limits")
+            defaults.on_click(lambda e: self.app.call_soon(self._default_thresholds, e.client))
 
     def _build_calibration_gui(self) -> None:
         g = self.server.gui
@@ -466,8 +552,45 @@ class SceneView:
         self._guard(client, self.app.rename_target, self.app.active_id, name)
 
     def _delete(self, client: Any) -> None:
+        if self.app.active_id is None:
+            self._notify(client, "Not done", "no active target", error=True)
+            return
+        tid = self.app.active_id
+        name = self.app.targets[tid].name
+        self._guard(client, self.app.delete_target, tid)
+        if tid not in self.app.targets:
+            self._notify(client, "Target deleted", f"{name}: Undo brings it back")
+
+    def _undo(self, client: Any) -> None:
+        done = self._guard(client, self.app.undo)
+        if done:
+            what = {"target_deleted": "delete", "target_renamed": "rename"}
+            self._notify(client, "Undone", f"{what.get(done['undone'], 'limits edit')} of "
+                         f"{self.app.targets[done['id']].name}")  # fmt: skip
+
+    def _confirm(self, name: str, client: Any) -> None:
+        tid = self._guard(client, self.app.confirm_pending, name)
+        if tid is not None:
+            self._notify(
+                client, "Target added", f"{self.app.targets[tid].name}: choose it under Active"
+            )
+
+    def _apply_thresholds(self, client: Any) -> None:
+        tid = self.app.active_id
+        if tid is None:
+            self._notify(client, "Not done", "no active target", error=True)
+            return
+        v = {k: float(h.value) for k, h in self.gui_thresholds.items()}
+        patch: dict[str, Any] = {
+            k: [v[f"{k}/0"], v[f"{k}/1"]]
+            for k in ("distance_mm", "tilt_deg", "handle_deg", "gap_on_mm", "gap_off_mm")
+        }
+        patch |= {k: v[k] for k in ("dwell_on_s", "dwell_off_s")}
+        self._guard(client, self.app.set_thresholds, tid, patch)
+
+    def _default_thresholds(self, client: Any) -> None:
         if self.app.active_id is not None:
-            self._guard(client, self.app.delete_target, self.app.active_id)
+            self._guard(client, self.app.set_thresholds, self.app.active_id, None)
 
     def _add_label(self, label: str, client: Any) -> None:
         self._guard(client, self.app.add_target_label, label)
@@ -486,9 +609,13 @@ class SceneView:
         if what == "targets":
             self._refresh_targets_gui()
             self._rebuild_targets()
+        elif what == "pending":
+            self._refresh_pending_gui()
+            self._rebuild_pending()
         elif what == "registration":
             self._set_mri_frame(self.app.navigator.T_head_mri)
             self._rebuild_targets()
+            self._rebuild_pending()
             self._refresh_registration_gui()
         elif what == "calibration":
             self._refresh_calibration_gui()
@@ -500,6 +627,39 @@ class SceneView:
         self.gui_active.options = tuple(opts)
         a = self.app.active_id
         self.gui_active.value = next((o for o in opts if o.startswith(f"{a}:")), "(none)")
+        u = self.app.undo_json()
+        self.gui_undo.disabled = u is None
+        what = {"target_deleted": "delete", "target_renamed": "rename"}
+        self.gui_undo.label = (
+            "Undo" if u is None else f"Undo {what.get(u['kind'], 'limits edit')} of {u['id']}"
+        )
+        self._refresh_thresholds_gui()
+
+    def _refresh_thresholds_gui(self) -> None:
+        """Show the limits the active target uses (its own or the defaults)."""
+        t = self.app.targets.get(self.app.active_id) if self.app.active_id else None
+        th = self.app.thresholds_for(t).to_json()
+        for key, h in self.gui_thresholds.items():
+            name, _, i = key.partition("/")
+            h.value = th[name][int(i)] if i else th[name]
+            h.disabled = t is None
+        own = "its own limits" if t is not None and t.thresholds is not None else "the defaults"
+        self.gui_thresholds_note.content = "no active target" if t is None else f"uses {own}"
+
+    def _refresh_pending_gui(self) -> None:
+        p = self.app.pending
+        for h in (self.gui_pending_name, self.gui_confirm, self.gui_cancel):
+            h.visible = p is not None
+        if p is None:
+            self.gui_pending.content = "Click on the brain to propose a target there."
+            return
+        x, y, z = (1e3 * p.target.point_mri).round(1)
+        near = p.near or "-"
+        self.gui_pending.content = (
+            f"**Pending target** (not yet added): MRI ({x:g}, {y:g}, {z:g}) mm, nearest "
+            f"10-10 position **{near}**. Confirm it with a name, cancel it, or click again."
+        )
+        self.gui_pending_name.value = p.target.name
 
     def _refresh_registration_gui(self) -> None:
         r = self.app.registration
@@ -515,6 +675,24 @@ class SceneView:
         self.gui_reg.content = "  \n".join(lines)
 
     # ---- targets ----------------------------------------------------------------------
+    def _rebuild_pending(self) -> None:
+        """The pending target: a magenta point with its name (nearest 10-10 label)."""
+        for name in ("/head/pending/label", "/head/pending"):
+            h = self.h.pop(name, None)
+            if h is not None:
+                h.remove()
+        p = self.app.pending
+        if p is None:
+            return
+        th = p.target.in_head(self.app.navigator.T_head_mri)
+        s = self.server.scene
+        self.h["/head/pending"] = s.add_icosphere(
+            "/head/pending", radius=0.004, color=PENDING, position=th.point_head
+        )
+        self.h["/head/pending/label"] = s.add_label(
+            "/head/pending/label", f"pending: {p.target.name}", position=(0.0, 0.0, 0.012)
+        )
+
     def _rebuild_targets(self) -> None:
         s = self.server.scene
         for name in self._target_nodes:
@@ -670,6 +848,8 @@ class SceneView:
         self.app.call_soon(self.views.__setitem__, client.client_id, view)
         if mode != VIEW_3D:  # restore the view this page had before its reload
             self.app.call_soon(self._set_view_safe, client.client_id, mode)
+        else:
+            self.app.call_soon(self._frame_new_client, client.client_id)
 
     def _on_disconnect(self, client: Any) -> None:
         self.app.call_soon(self.views.pop, client.client_id, None)
@@ -763,6 +943,58 @@ class SceneView:
         view.ar_history.append(sent)
         self.app.latency.add("ar_sent", 1000.0 * (now_s() - st.timestamp_s))
 
+    # ---- camera views ---------------------------------------------------------------------
+    def _view_button(self, name: str, client: Any) -> None:
+        self._guard(client, self.set_camera_view, client.client_id, name)
+
+    def set_camera_view(self, client_id: int, name: str) -> None:
+        """Point one client's 3D camera at the head from ``name`` (``CAMERA_VIEWS``), at a
+        distance that frames it; ``coil``: from behind the coil along its axis (headless
+        API too). An AR client goes back to the 3D view."""
+        view = self.views.get(client_id)
+        if view is None:
+            raise NotFoundError(f"no client {client_id}")
+        if name not in CAMERA_VIEWS:
+            raise AppError(f"view: unknown view {name!r:.40} (choose {', '.join(CAMERA_VIEWS)})")
+        st = self.app.state
+        if st is None or st.T_world_head is None:
+            raise AppError("the head is not tracked: no view of it to set")
+        cam = view.client.camera
+        aspect = cam.image_width / cam.image_height if cam.image_height else 1.0
+        dist = framing_distance_m(self.head_radius_m, cam.fov, aspect)
+        if name == "coil":
+            if st.T_world_coil is None:
+                raise AppError("the coil is not tracked: no view down it")
+            T = st.T_world_coil
+            eye, look, up = T[:3, 3] - dist * T[:3, 2], T[:3, 3] + 0.03 * T[:3, 2], -T[:3, 0]
+        else:
+            eye, look, up = self._head_view(st, name, dist)
+        self.set_view(client_id, VIEW_3D)
+        with view.client.atomic():
+            cam.position = eye
+            cam.look_at = look
+            cam.up_direction = up
+        view.client.flush()
+        view.sent["camera_view"] = name
+
+    def _head_view(self, st: NavState, name: str, dist: float) -> tuple[np.ndarray, ...]:
+        """Eye, look-at point and up of a head view (world frame)."""
+        T = st.T_world_head @ st.T_head_mri
+        R = T[:3, :3] / np.linalg.norm(T[:3, :3], axis=0)  # the registration may scale
+        centre = T[:3, :3] @ self.head_centre_mri + T[:3, 3]
+        towards, up = (np.asarray(v, float) for v in HEAD_VIEWS[name])
+        towards = R @ (towards / np.linalg.norm(towards))
+        scale = float(np.max(np.linalg.norm(T[:3, :3], axis=0)))
+        return centre + scale * dist * towards, centre, R @ up
+
+    def _frame_new_client(self, client_id: int) -> None:
+        """A new 3D client starts on the default view of the head, if it is tracked."""
+        view = self.views.get(client_id)
+        if view is None or view.mode != VIEW_3D:
+            return
+        with contextlib.suppress(AppError):
+            self.set_camera_view(client_id, "default")
+
     # ---- clicks -----------------------------------------------------------------------
     def _on_click_event(self, event: Any) -> None:
         self.app.call_soon(
@@ -772,15 +1004,16 @@ class SceneView:
             event.client,
         )
 
-    def _click(self, origin: np.ndarray, direction: np.ndarray, client: Any) -> str | None:
-        tid = self._guard(client, self.app.add_target_ray, origin, direction)
-        if tid is not None:
-            self._notify(client, "Target added", f"{self.app.targets[tid].name} ({tid}) is active")
-        return tid
+    def _click(self, origin: np.ndarray, direction: np.ndarray, client: Any) -> Any:
+        p = self._guard(client, self.pick_ray, origin, direction)
+        if p is not None:
+            self._notify(client, "Pending target", f"near {p.near}: confirm or cancel in Targets")
+        return p
 
-    def pick_ray(self, origin: np.ndarray, direction: np.ndarray) -> str:
-        """Mark a target where a world ray meets the brain (headless API; app loop)."""
-        return self.app.add_target_ray(origin, direction)
+    def pick_ray(self, origin: np.ndarray, direction: np.ndarray) -> Any:
+        """Propose a target where a world ray meets the brain: the pending target, which
+        the operator confirms or cancels (headless API; app loop)."""
+        return self.app.propose_target_ray(origin, direction)
 
     def screen_ray(self, client_id: int, uv: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
         """World ray through a screen point (0-1, OpenCV convention) of a client's camera."""
@@ -798,8 +1031,8 @@ class SceneView:
         d = R @ d_cam
         return np.asarray(st.position, float), d / np.linalg.norm(d)
 
-    def pick_screen(self, client_id: int, uv: tuple[float, float]) -> str:
-        """Mark a target under a screen point of a client's camera (headless API)."""
+    def pick_screen(self, client_id: int, uv: tuple[float, float]) -> Any:
+        """Propose a target under a screen point of a client's camera (headless API)."""
         return self.pick_ray(*self.screen_ray(client_id, uv))
 
     # ---- read-back ------------------------------------------------------------------
