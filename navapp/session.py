@@ -67,7 +67,13 @@ import numpy as np
 
 from navapp import atomicio
 from navapp.geometry import quat_wxyz_from_R, transform_points
-from navapp.targeting import OnTargetThresholds, StimulationEvent, Target, text_problem
+from navapp.targeting import (
+    OnTargetThresholds,
+    StimulationEvent,
+    Target,
+    ThresholdsError,
+    text_problem,
+)
 
 FORMAT = "navapp-session/1"
 JOURNAL = "session.jsonl"
@@ -736,6 +742,28 @@ def _xyz(prefix: str, v: np.ndarray | None, scale: float = 1e3, unit: str = "mm"
 
 
 TARGET_VECTORS = ("point_mri", "entry_mri", "axis_mri", "handle_mri", "normal_mri")
+# A target's own on-target limits (empty cells: the defaults), column -> (field, index).
+THRESHOLD_COLUMNS = {
+    "th_distance_enter_mm": ("distance_mm", 0),
+    "th_distance_leave_mm": ("distance_mm", 1),
+    "th_tilt_enter_deg": ("tilt_deg", 0),
+    "th_tilt_leave_deg": ("tilt_deg", 1),
+    "th_twist_enter_deg": ("handle_deg", 0),
+    "th_twist_leave_deg": ("handle_deg", 1),
+    "th_gap_on_min_mm": ("gap_on_mm", 0),
+    "th_gap_on_max_mm": ("gap_on_mm", 1),
+    "th_gap_off_min_mm": ("gap_off_mm", 0),
+    "th_gap_off_max_mm": ("gap_off_mm", 1),
+    "th_dwell_on_s": ("dwell_on_s", None),
+    "th_dwell_off_s": ("dwell_off_s", None),
+}
+
+
+def _threshold_cells(th: OnTargetThresholds | None) -> dict:
+    if th is None:
+        return dict.fromkeys(THRESHOLD_COLUMNS)
+    j = th.to_json()
+    return {c: j[f] if i is None else j[f][i] for c, (f, i) in THRESHOLD_COLUMNS.items()}
 
 
 def target_rows(targets: dict[str, Target], active_id: str | None) -> list[dict]:
@@ -747,6 +775,7 @@ def target_rows(targets: dict[str, Target], active_id: str | None) -> list[dict]
             is_point = k in ("point_mri", "entry_mri")
             row |= _xyz(k, getattr(t, k), 1e3 if is_point else 1.0, "mm" if is_point else "")
         row["source"] = t.source
+        row |= _threshold_cells(t.thresholds)
         rows.append(row)
     return rows
 
@@ -878,6 +907,7 @@ TARGET_COLUMNS = [
     *(f"{k}_{a}_mm" for k in TARGET_VECTORS[:2] for a in "xyz"),
     *(f"{k}_{a}" for k in TARGET_VECTORS[2:] for a in "xyz"),
     "source",
+    *THRESHOLD_COLUMNS,
 ]
 PULSE_COLUMNS = [
     "index",
@@ -1014,11 +1044,17 @@ def read_targets_csv(
         problem = check(point) if check is not None else None
         if problem:
             raise TargetImportError(f"{where}: line {n}, columns point_mri_x..z_mm: {problem}")
+        given = [c for c in THRESHOLD_COLUMNS if (row.get(c) or "").strip()]
+        try:
+            th = _row_thresholds({c: num(c) for c in given})
+        except ThresholdsError as e:
+            raise TargetImportError(f"{where}: line {n}: {e}") from None
         if not has:
             try:
-                out.append(complete(name, point))  # type: ignore[misc]
+                placed = complete(name, point)  # type: ignore[misc]
             except (ValueError, ArithmeticError) as e:
                 raise TargetImportError(f"{where}: line {n}: cannot place {name!r}: {e}") from None
+            out.append(placed.with_thresholds(th))
             continue
         dirs = {}
         for k in ("axis_mri", "handle_mri", "normal_mri"):
@@ -1039,6 +1075,21 @@ def read_targets_csv(
                 dirs["handle_mri"],
                 dirs["normal_mri"],
                 source,
+                th,
             )
         )
     return out
+
+
+def _row_thresholds(cells: dict[str, float]) -> OnTargetThresholds | None:
+    """A row's own limits from its ``th_*`` cells (missing ones: the defaults), or None."""
+    if not cells:
+        return None
+    values = OnTargetThresholds().to_json()
+    for c, v in cells.items():
+        f, i = THRESHOLD_COLUMNS[c]
+        if i is None:
+            values[f] = v
+        else:
+            values[f][i] = v
+    return OnTargetThresholds.from_json(values)

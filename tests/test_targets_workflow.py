@@ -190,3 +190,18 @@ def test_default_names_are_not_electrode_names(anatomy: Anatomy) -> None:
     assert name == f"target 4 (near {near})"
     labels = {k.lower() for k in anatomy.eeg_mri} | {"t3", "t4", "t5", "t6"}
     assert name.lower() not in labels and name.split()[0] not in labels
+
+
+def test_own_limits_travel_through_the_csv_export_and_import() -> None:
+    from navapp.session import read_targets_csv, targets_csv, targets_json
+
+    wide = OnTargetThresholds.from_json({"distance_mm": [4, 6], "dwell_on_s": 1.5})
+    targets = {"t1": target("own").with_thresholds(wide), "t2": target("defaults", 0.05)}
+    text = targets_csv(targets, "t1")
+    back = read_targets_csv(text)
+    assert [t.thresholds for t in back] == [wide, None]
+    rows = targets_json(targets, "t1")["targets"]
+    assert rows[0]["th_distance_enter_mm"] == 4.0 and rows[1]["th_distance_enter_mm"] is None
+    bad = text.replace(",4.0,6.0,", ",7.0,6.0,", 1)
+    with pytest.raises(ValueError, match=r"line 2: thresholds\.distance_mm: enter 7 must not"):
+        read_targets_csv(bad)
