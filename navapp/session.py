@@ -1015,7 +1015,7 @@ def read_targets_csv(
                     f"{where}: line {n}, column {c}: expected a number, got {raw!r:.40}"
                 ) from None
             if not math.isfinite(v):
-                raise TargetImportError(f"{where}: line {n}, column {c}: not finite ({raw})")
+                raise TargetImportError(f"{where}: line {n}, column {c}: not finite ({_cut(raw)})")
             return v
 
         if not any((v or "").strip() for v in row.values() if isinstance(v, str)):
@@ -1079,6 +1079,11 @@ def read_targets_csv(
             )
         )
     return out
+
+
+def _cut(text: str, n: int = 40) -> str:
+    """A cell for an error message: a 1000-digit number is shown by its length."""
+    return text if len(text) <= n else f"a number of {len(text)} characters"
 
 
 def _row_thresholds(cells: dict[str, float]) -> OnTargetThresholds | None:
