@@ -69,12 +69,11 @@ def test_huge_board_is_refused_while_tracking_goes_on(service) -> None:
 
     before = frames_in(2.0, lambda: time.sleep(0.05))
     answers = []
-    during = frames_in(
-        2.0,
-        lambda: answers.append(
-            post(server, "/api/calibration/intrinsics/start", body, timeout_s=1.0)
-        ),
-    )
+    def ask() -> None:  # paced like the quiet window: one request, then the same pause
+        answers.append(post(server, "/api/calibration/intrinsics/start", body, timeout_s=1.0))
+        time.sleep(0.05)
+
+    during = frames_in(2.0, ask)
     assert answers and all(a.status == 400 for a in answers)
     assert "cols: expected a whole number 2-50, got 1000000000" in answers[0].error
     assert before > 5 and during >= 0.5 * before, (before, during)
