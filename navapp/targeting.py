@@ -587,6 +587,29 @@ class OnTargetThresholds:
             or not self.gap_off_mm[0] <= e.gap_mm <= self.gap_off_mm[1]
         )
 
+    def exceeded(self, e: GuidanceErrors, limits: Literal["enter", "leave"] = "enter") -> list[str]:
+        """Each limit ``e`` is beyond, with its number and the limit ("tilt 6.1 deg > 5 deg"):
+        the "enter" limits say why the coil is not on target yet, "leave" why it left."""
+        k = 0 if limits == "enter" else 1
+        gap_lo, gap_hi = self.gap_on_mm if k == 0 else self.gap_off_mm
+        out = []
+        if not e.hit:
+            out.append("coil axis misses the cortex")
+        if e.distance_mm > self.distance_mm[k]:
+            out.append(f"distance {e.distance_mm:.1f} mm > {self.distance_mm[k]:g} mm")
+        if e.tilt_deg > self.tilt_deg[k]:
+            out.append(f"tilt {e.tilt_deg:.1f} deg > {self.tilt_deg[k]:g} deg")
+        if abs(e.handle_deg) > self.handle_deg[k]:
+            out.append(f"twist {abs(e.handle_deg):.1f} deg > {self.handle_deg[k]:g} deg")
+        if e.gap_mm > gap_hi:
+            out.append(f"coil {e.gap_mm:.1f} mm off the scalp > {gap_hi:g} mm")
+        elif e.gap_mm < gap_lo:
+            if gap_lo <= 0:
+                out.append(f"coil {-e.gap_mm:.1f} mm into the scalp > {-gap_lo:g} mm")
+            else:
+                out.append(f"coil {e.gap_mm:.1f} mm off the scalp < {gap_lo:g} mm")
+        return out
+
 
 class OnTargetMonitor:
     """On-target state that does not flicker: it turns on after the errors have stayed
@@ -597,10 +620,31 @@ class OnTargetMonitor:
         self.thresholds = thresholds or OnTargetThresholds()
         self.on = False
         self._since: float | None = None
+        self._dwell_s = 0.0  # the dwell of the crossing under way (thresholds may change)
 
     def reset(self) -> None:
         self.on = False
         self._since = None
+
+    @property
+    def entering(self) -> bool:
+        """Within the enter limits, waiting out the dwell before turning on."""
+        return not self.on and self._since is not None
+
+    def dwell_progress(self, time_s: float) -> float | None:
+        """How far the crossing under way is through its dwell (0-1); None when none is."""
+        if self._since is None:
+            return None
+        if self._dwell_s <= 0:
+            return 1.0
+        return min(1.0, max(0.0, (time_s - self._since) / self._dwell_s))
+
+    def explain(self, errors: GuidanceErrors | None) -> list[str]:
+        """Why the state is off (or about to turn off), in the words of ``exceeded``; empty
+        while on and within the leave limits, or while entering."""
+        if errors is None:
+            return []
+        return self.thresholds.exceeded(errors, "leave" if self.on else "enter")
 
     def update(self, errors: GuidanceErrors | None, time_s: float) -> bool:
         th = self.thresholds
@@ -615,6 +659,7 @@ class OnTargetMonitor:
             return self.on
         if self._since is None:
             self._since = time_s
+        self._dwell_s = dwell
         if time_s - self._since >= dwell:
             self.on = not self.on
             self._since = None

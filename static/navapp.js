@@ -22,26 +22,57 @@ const navapp = {
   },
   say(text, warn) {
     const s = document.getElementById("status");
+    if (!s) return;
     s.textContent = text; s.className = warn ? "warn" : "";
   },
-  async refresh() {
-    try {
-      const st = await navapp.json("/api/status");
-      const cams = Object.entries(st.cameras).map(([k, c]) =>
-        `${k}: ${c.state}${c.error ? ` ⚠ ${c.error}` : ""}`).join(" · ");
-      const bodies = Object.entries(st.bodies).map(([k, b]) =>
-        `${k}: ${b.tracked ? "tracked" : "⚠ lost"}`).join(" · ");
-      const nav = st.navigation || {};
-      const g = nav.guidance;
-      const light = document.getElementById("light");
-      if (light) {
-        light.className = "light " + (nav.on_target ? "on" : "off");
-        light.textContent = g ? `${nav.on_target ? "ON TARGET" : "off target"} · ${g.distance_mm.toFixed(1)} mm · tilt ${g.tilt_deg.toFixed(1)}°`
-                              : "no guidance";
-      }
-      const lost = Object.values(st.cameras).some((c) => c.state === "no frame");
-      navapp.say(`${cams} | ${bodies} | ${st.frames_tracked} frames`, lost);
-    } catch (e) { navapp.say(`status unavailable: ${e.message}`, true); }
+  // The push channel (docs/live.md): every tracked frame's guidance and the app's events.
+  // Reconnects by itself; ``onMessage(msg, arrivedMs)`` gets each message and the page's
+  // performance.now() at its arrival.
+  live(onMessage) {
+    const open = () => {
+      const ws = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/api/live`);
+      ws.onmessage = (e) => { try { onMessage(JSON.parse(e.data), performance.now()); } catch (err) { console.error(err); } };
+      ws.onclose = () => setTimeout(open, 1000);
+    };
+    open();
+  },
+  // How old a state's capture is now (ms): its age when sent, on the server's clock, plus
+  // the time since it arrived, on this page's clock (the two clocks need not agree).
+  ageMs(msg, arrivedMs) {
+    return 1000 * (msg.sent_unix - msg.time_unix) + (performance.now() - arrivedMs);
+  },
+  FRESH_MS: 200,
+  fmt(v, digits = 1, signed = false) {
+    if (v === null || v === undefined) return "—";
+    const t = v.toFixed(digits);
+    return signed && v > 0 ? `+${t}` : t;
+  },
+  // The pill and the status line of the other pages, from the same state the guide shows.
+  last: null,
+  showState(msg, arrivedMs) {
+    navapp.last = {msg, arrivedMs};
+    const light = document.getElementById("light");
+    if (light) {
+      light.className = `light ${msg.state}`;
+      light.dataset.frame = msg.frame;
+      const word = {on: "ON TARGET", off: "off target", "not-tracked": "NOT TRACKED"}[msg.state];
+      const nums = msg.distance_mm === null ? "" : ` · ${navapp.fmt(msg.distance_mm)} mm · tilt ${navapp.fmt(msg.tilt_deg)}°`;
+      light.textContent = `${word}${nums}${msg.reason ? ` · ${msg.reason}` : ""}`;
+    }
+  },
+  showLine() {  // once a second, so a message from ``say`` stays readable meanwhile
+    const l = navapp.last;
+    if (!l) return;
+    const light = document.getElementById("light");
+    if (navapp.ageMs(l.msg, l.arrivedMs) > navapp.FRESH_MS) {
+      if (light) { light.className = "light stale"; light.textContent = "no update from navapp"; }
+      navapp.say("no update from navapp: connection or tracking stopped", true);
+      return;
+    }
+    const cams = Object.entries(l.msg.cameras).map(([k, c]) => `${k}: ${c}`).join(" · ");
+    const bodies = Object.entries(l.msg.bodies).map(([k, b]) => `${k}: ${b ? "tracked" : "⚠ lost"}`).join(" · ");
+    const lost = Object.values(l.msg.cameras).some((c) => c === "no frame");
+    navapp.say(`${cams} | ${bodies} | ${l.msg.frames_tracked} frames · frame ${l.msg.frame}`, lost);
   },
   async cameraPicker(select, onChange) {
     const st = await navapp.json("/api/status");
@@ -122,5 +153,7 @@ if (viewer) {  // the viewer's window is replaced while it loads and when it rel
   viewer.addEventListener("load", hookViewer);
   setInterval(hookViewer, 500);
 }
-setInterval(navapp.refresh, 1000);
-navapp.refresh();
+if (!window.navappOwnLive) {  // the guide page runs its own handler of the same channel
+  navapp.live((msg, at) => { if (msg.type === "state") navapp.showState(msg, at); });
+  setInterval(navapp.showLine, 1000);
+}

@@ -228,6 +228,8 @@ def makers(server: Server) -> dict[tuple[str, str], Maker]:
         ("GET", "/"): get(pick("/")),
         ("GET", "/side"): get(pick("/side")),
         ("GET", "/camera"): get(pick("/camera")),
+        ("GET", "/guide"): get(pick("/guide")),
+        ("GET", "/api/live"): get(pick("/api/live")),  # not an upgrade: a 4xx
         ("GET", "/static"): get(
             pick("/static/navapp.js", "/static/nope.js", "/static/..%2f..%2fetc")
         ),

@@ -18,6 +18,7 @@ import numpy as np
 from navapp.anatomy import Anatomy
 from navapp.cameras.frames import FrameSet, now_s
 from navapp.config import Rig
+from navapp.guidance import GuidanceView, LostClock, guidance_view, missing
 from navapp.navigation import Navigator
 from navapp.targeting import (
     GuidanceErrors,
@@ -93,6 +94,7 @@ class NavState:
     cameras: dict[str, CameraStatus]
     bodies: dict[str, BodyStatus]
     track_ms: float
+    guidance: GuidanceView  # what every screen shows of this frame (navapp/guidance.py)
 
     @property
     def latency_ms(self) -> float:
@@ -109,6 +111,7 @@ class NavState:
             "target": self.target_id,
             "guidance": None if self.errors is None else self.errors.to_json(),
             "on_target": self.on_target,
+            "guide": self.guidance.to_json(),
             "track_ms": self.track_ms,
         }
 
@@ -128,6 +131,7 @@ class LiveNavigator:
         self.tracker = Tracker(rig, executor=executor)
         self.nav = Navigator(anatomy, None if T_head_mri is None else np.asarray(T_head_mri, float))
         self.monitor = OnTargetMonitor()
+        self.lost = LostClock()
         self._target_id: str | None = None
 
     @property
@@ -201,6 +205,30 @@ class LiveNavigator:
                     p.sigma_translation_mm,
                     p.sigma_rotation_deg,
                 )
+        view = guidance_view(
+            frame=fs.index,
+            timestamp_s=fs.timestamp_s,
+            time_unix=time.time() - (now_s() - fs.timestamp_s),
+            tracked_unix=time.time(),
+            target=target,
+            target_id=target_id,
+            errors=err,
+            monitor=self.monitor,
+            lost=self.lost.update(
+                missing(
+                    T_wh is not None,
+                    res.T_world("coil") is not None,
+                    any(c.state != "no frame" for c in cams.values()),
+                ),
+                fs.timestamp_s,
+            ),
+            T_head_coil=T_hc,
+            stim=stim,
+            T_head_mri=self.T_head_mri,
+            sigma_mm=None if unc is None else unc.sigma_mm,
+            cameras={k: c.state for k, c in cams.items()},
+            bodies={k: b.tracked for k, b in bodies.items()},
+        )
         ms = 1000 * (time.perf_counter() - t0)
         return NavState(
             fs.index,
@@ -222,6 +250,7 @@ class LiveNavigator:
             cams,
             bodies,
             ms,
+            view,
         )
 
 

@@ -30,6 +30,7 @@ from navapp.calibration.boards import BoardError, BoardSpec
 from navapp.cameras.frames import now_s
 from navapp.config import CameraModel, Rig
 from navapp.geometry import quat_wxyz_from_R
+from navapp.guidance import guidance_markdown
 from navapp.server.app import AppError, NavApp, NotFoundError
 from navapp.server.ar import VirtualCamera, Warper, virtual_camera, viser_camera_pose
 from navapp.server.live import NavState
@@ -625,20 +626,7 @@ class SceneView:
         if lost:
             rows.insert(0, f"**⚠ camera without frames: {', '.join(lost)}**\n")
         self.gui_tracking.content = "\n".join(rows)
-        t = st.target
-        if t is None:
-            g = "No active target: click on the brain or add one from a 10-20 label."
-        elif st.errors is None:
-            g = f"**{t.name}**: ⚠ coil or head not tracked"
-        else:
-            e = st.errors
-            light = "🟢 **ON TARGET**" if st.on_target else "🔴 off target"
-            sigma = "" if st.uncertainty is None else f" (±{st.uncertainty.sigma_mm:.1f} mm)"
-            g = (
-                f"**{t.name}** {light}  \ndistance {e.distance_mm:.1f} mm{sigma}  \n"
-                f"tilt {e.tilt_deg:.1f}°  \nhandle {e.handle_deg:+.1f}°  \n"
-                f"gap {e.gap_mm:+.1f} mm"
-            )
+        g = guidance_markdown(st.guidance)
         self.gui_guidance.content = g + f"  \npulses logged: {len(self.app.pulses)}"
 
     # ---- per-client views -------------------------------------------------------------

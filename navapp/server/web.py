@@ -38,6 +38,7 @@ from navapp.cameras.browser import UnknownDeviceError, UploadError
 from navapp.server.app import AppError, NavApp, NotFoundError
 from navapp.server.devices import DeviceBusyError, DeviceHub, annotate_device
 from navapp.server.guard import DoorPolicy, guard_middleware
+from navapp.server.live_channel import live_socket
 from navapp.server.scene import VIEWER_KEY_RE, VIEWER_PATH, SceneView
 from navapp.server.views import annotate
 from navapp.targeting import text_problem
@@ -223,6 +224,13 @@ async def status(request: web.Request) -> web.Response:
         for k, v in scene.views.items()
     }
     return web.json_response(out)
+
+
+async def live(request: web.Request) -> web.StreamResponse:
+    """The push channel of every frame's guidance and the app's events (docs/live.md)."""
+    if not web.WebSocketResponse().can_prepare(request).ok:
+        raise AppError("/api/live: a websocket only (docs/live.md); open it with new WebSocket()")
+    return await live_socket(request, request.app[APP_KEY])
 
 
 async def list_targets(request: web.Request) -> web.Response:
@@ -729,8 +737,10 @@ def build_web_app(
     r.add_get("/", _page("index.html"))
     r.add_get("/side", _page("side.html"))
     r.add_get("/camera", _page("camera.html"))
+    r.add_get("/guide", _page("guide.html"))
     r.add_static("/static/", STATIC_DIR)
     r.add_get("/api/status", status)
+    r.add_get("/api/live", live)
     r.add_get("/api/targets", list_targets)
     r.add_post("/api/targets", add_target)
     r.add_patch("/api/targets/{tid}", change_target)
