@@ -96,9 +96,15 @@
     shownOn = state === "on";
   }
 
+  let expiry = null;
+  const expire = () => { if (last) show(last.msg, false, staleReason()); };
+
   function update(msg, arrivedMs) {
     last = {msg, arrivedMs};
-    const fresh = navapp.ageMs(msg, arrivedMs) <= navapp.FRESH_MS;
+    const age = navapp.ageMs(msg, arrivedMs);
+    const fresh = age <= navapp.FRESH_MS;
+    clearTimeout(expiry);  // the numbers go the moment they turn FRESH_MS old
+    if (fresh) expiry = setTimeout(expire, navapp.FRESH_MS - age + 1);
     const reason = fresh ? msg.reason : staleReason();
     show(msg, fresh, reason);
     root.setAttribute("data-guide-frame", msg.frame);
@@ -116,8 +122,8 @@
     return `no update from navapp for ${age.toFixed(1)} s`;
   }
 
-  // Nothing new for FRESH_MS: the numbers go, the state says why (a stopped tracker, a
-  // dropped connection); checked often so it happens within a frame or two of the limit.
+  // Nothing new for FRESH_MS: the numbers have gone (``expire``); the reason keeps
+  // counting how long (a stopped tracker, a dropped connection).
   setInterval(() => {
     $("age").textContent = last ? `frame ${last.msg.frame}` : "";
     if (!last || navapp.ageMs(last.msg, last.arrivedMs) <= navapp.FRESH_MS) return;

@@ -51,6 +51,10 @@ const navapp = {
   last: null,
   showState(msg, arrivedMs) {
     navapp.last = {msg, arrivedMs};
+    clearTimeout(navapp.expiry);  // never an old number shown as current
+    const age = navapp.ageMs(msg, arrivedMs);
+    if (age > navapp.FRESH_MS) { navapp.showLine(); return; }
+    navapp.expiry = setTimeout(navapp.showLine, navapp.FRESH_MS - age + 1);
     const light = document.getElementById("light");
     if (light) {
       light.className = `light ${msg.state}`;
