@@ -235,10 +235,10 @@ def guidance_view(
 def guidance_markdown(v: GuidanceView) -> str:
     """The viser panel's guidance text: the same words and numbers as the guide page."""
     if v.target_id is None:
-        return v.reason
+        return f"{v.reason}  \n(frame {v.frame})"
     name = f"**{v.target_name}**"
     if v.state == "not-tracked":
-        return f"{name} ⚠ NOT TRACKED  \n{v.reason}"
+        return f"{name} ⚠ NOT TRACKED  \n{v.reason}  \n(frame {v.frame})"
     e = v.errors
     assert e is not None
     light = "🟢 **ON TARGET**" if v.state == "on" else "🔴 off target"

@@ -223,3 +223,63 @@ def test_no_number_older_than_200_ms_is_shown(demo) -> None:
         assert page.locator('[data-guide="state"]').text_content() == "not-tracked"
     finally:
         page.close()
+
+
+def test_every_screen_shows_the_same_view_of_a_frame(demo) -> None:
+    """The pill (here on /camera, a page without the 3D view), the viser panel and the
+    channel's JSON all come from the frame's one GuidanceView."""
+    import websockets
+
+    from navapp.guidance import guidance_markdown
+
+    th, server, browser = demo
+    app = server.app
+    views = {}
+
+    async def record() -> None:
+        box = app.states.subscribe()
+        try:
+            while True:
+                st = await box.get()
+                views[st.index] = st.guidance
+        finally:
+            app.states.unsubscribe(box)
+
+    async def channel() -> list[dict]:
+        url = f"ws://127.0.0.1:{server.port}/api/live"
+        origin = f"http://127.0.0.1:{server.port}"
+        async with websockets.connect(url, origin=origin) as ws:
+            return [json.loads(await asyncio.wait_for(ws.recv(), 30)) for _ in range(5)]
+
+    task = th.call(lambda: asyncio.get_running_loop().create_task(record()))
+    page = browser.new_page(viewport={"width": 1024, "height": 768})
+    page.set_default_timeout(TIMEOUT_MS)
+    try:
+        msgs = asyncio.run(channel())
+        assert msgs[0]["type"] == "hello" and msgs[0]["fresh_s"] == 0.2
+        for m in (m for m in msgs if m["type"] == "state"):
+            assert views[m["frame"]].to_json().items() <= m.items()
+            assert {"pulses", "frames_tracked", "sent_unix"} <= m.keys()
+        page.goto(f"http://127.0.0.1:{server.port}/camera")
+        page.wait_for_function("document.getElementById('light').dataset.frame")
+        pills = panels = 0
+        for _ in range(20):
+            frame, text = page.evaluate(
+                "(() => { const l = document.getElementById('light');"
+                " return [Number(l.dataset.frame), l.textContent]; })()"
+            )
+            v = views.get(frame)
+            if v is not None and v.errors is not None and "no update" not in text:
+                assert f"{v.errors.distance_mm:.1f} mm" in text, (text, v)
+                assert text.startswith("ON TARGET" if v.state == "on" else "off target")
+                pills += 1
+            panel = server.scene.gui_guidance.content
+            shown = int(panel.rsplit("(frame ", 1)[1].split(")")[0])
+            if shown in views:
+                assert panel.startswith(guidance_markdown(views[shown])), panel
+                panels += 1
+            page.wait_for_timeout(100)
+        assert pills > 0 and panels > 0, (pills, panels)
+    finally:
+        page.close()
+        th.call(task.cancel)
