@@ -8,6 +8,7 @@ from __future__ import annotations
 import asyncio
 import json
 import urllib.request
+from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 from browser import CHROMIUM, chromium
@@ -255,7 +256,8 @@ def test_every_screen_shows_the_same_view_of_a_frame(demo) -> None:
     page = browser.new_page(viewport={"width": 1024, "height": 768})
     page.set_default_timeout(TIMEOUT_MS)
     try:
-        msgs = asyncio.run(channel())
+        with ThreadPoolExecutor(1) as pool:  # Playwright's loop runs on this thread
+            msgs = pool.submit(asyncio.run, channel()).result(60)
         assert msgs[0]["type"] == "hello" and msgs[0]["fresh_s"] == 0.2
         for m in (m for m in msgs if m["type"] == "state"):
             assert views[m["frame"]].to_json().items() <= m.items()
