@@ -117,9 +117,12 @@
     if (log.length > 20000) log.splice(0, 10000);
   }
 
-  function staleReason() {
-    const age = last ? navapp.ageMs(last.msg, last.arrivedMs) / 1000 : 0;
-    return `no update from navapp for ${age.toFixed(1)} s`;
+  function staleReason() {  // updates that stopped, or that come but late (a loaded server)
+    if (!last) return "connecting…";
+    const quiet = (performance.now() - last.arrivedMs) / 1000;
+    const age = navapp.ageMs(last.msg, last.arrivedMs) / 1000;
+    return quiet * 1000 > navapp.FRESH_MS ? `no update from navapp for ${quiet.toFixed(1)} s`
+                                          : `tracking late: newest frame ${age.toFixed(1)} s old`;
   }
 
   // Nothing new for FRESH_MS: the numbers have gone (``expire``); the reason keeps

@@ -69,7 +69,8 @@ const navapp = {
     if (!l) return;
     const light = document.getElementById("light");
     if (navapp.ageMs(l.msg, l.arrivedMs) > navapp.FRESH_MS) {
-      if (light) { light.className = "light stale"; light.textContent = "no update from navapp"; }
+      const quiet = performance.now() - l.arrivedMs > navapp.FRESH_MS;
+      if (light) { light.className = "light stale"; light.textContent = quiet ? "no update from navapp" : "tracking late"; }
       navapp.say("no update from navapp: connection or tracking stopped", true);
       return;
     }
