@@ -40,7 +40,9 @@
   const setText = (el, text) => { if (el.textContent !== text) el.textContent = text; };
   const NUMS = [["distance_mm", 1, false], ["tilt_deg", 1, false], ["handle_deg", 1, true], ["gap_mm", 1, true]];
 
+  let showingFresh = false;
   function show(msg, fresh, reason) {
+    showingFresh = fresh;
     const state = fresh ? msg.state : "not-tracked";
     document.body.className = {on: "on", off: "off", "not-tracked": "nt"}[state];
     setText(hook("state"), state);
@@ -98,6 +100,13 @@
 
   let expiry = null;
   const expire = () => { if (last) show(last.msg, false, staleReason()); };
+  // Checked again before every paint: a timer can run late on a starved page, a paint
+  // must still never show a number past FRESH_MS.
+  const beforePaint = () => {
+    if (showingFresh && navapp.ageMs(last.msg, last.arrivedMs) > navapp.FRESH_MS) expire();
+    requestAnimationFrame(beforePaint);
+  };
+  requestAnimationFrame(beforePaint);
 
   function update(msg, arrivedMs) {
     last = {msg, arrivedMs};

@@ -115,10 +115,13 @@ def test_guide_keeps_up_with_tracking(demo, size) -> None:
                          attributeFilter: ['data-guide-frame']}); }"""
         )
         n0 = app.frames_tracked
-        page.wait_for_timeout(4000)  # a window of frames, whatever it lasts
+        for _ in range(600):  # a window of 60 tracked frames, however long it lasts
+            if app.frames_tracked - n0 >= 60:
+                break
+            page.wait_for_timeout(100)  # (lets Playwright run meanwhile)
         seen = page.evaluate("window.seenFrames.size")
         n = app.frames_tracked - n0
-        assert n > 20, n
+        assert n >= 60, n
         # At least every other tracked frame reaches the page: 15/s while tracking runs at 30.
         assert seen >= 0.5 * n, (seen, n)
     finally:
@@ -179,7 +182,11 @@ def test_lost_coil_turns_the_guide_not_tracked_within_300_ms(demo) -> None:
         first = next(e for e in after if e["state"] == "not-tracked")
         assert first["captureUnix"] - lost[1] <= 0.3, (first, lost)
         assert all(e["state"] == "not-tracked" for e in after), after[:5]
-        assert "not seen" in first["reason"] or "no camera" in first["reason"], first
+        page.wait_for_function(  # the reason of a fresh state (a late one says "late")
+            f"window.guideLog.some(e => e.frame >= {lost[0]} && e.fresh)"
+        )
+        told = [e["reason"] for e in guide_log(page) if e["frame"] >= lost[0] and e["fresh"]]
+        assert all("not seen" in r or "no camera" in r for r in told), told[:5]
         assert page.locator('[data-guide="distance_mm"]').text_content() == "—"
     finally:
         for cam in app.rig.camera_names:
@@ -202,13 +209,15 @@ def test_no_number_older_than_200_ms_is_shown(demo) -> None:
     page = open_guide(browser, server, VIEWPORTS[0], route)
     try:
         page.wait_for_function("window.guideLog.some(e => e.fresh && e.distance !== '—')")
-        page.evaluate(
+        page.evaluate(  # what each painted frame shows, and how old its state is then
             """() => { window.ages = [];
-                setInterval(() => { const e = window.guideLog[window.guideLog.length - 1];
+                const sample = () => { const e = window.guideLog[window.guideLog.length - 1];
                   const now = performance.timeOrigin + performance.now();
                   const age = 1000 * (e.sentUnix - e.captureUnix) + (now - e.shownUnixMs);
                   window.ages.push([age, document.querySelector('[data-guide="distance_mm"]')
-                                   .textContent]); }, 5); }"""
+                                   .textContent]);
+                  requestAnimationFrame(sample); };
+                requestAnimationFrame(sample); }"""
         )
         page.wait_for_timeout(500)
         forward["on"] = False
@@ -219,7 +228,7 @@ def test_no_number_older_than_200_ms_is_shown(demo) -> None:
         page.wait_for_timeout(500)
         ages = page.evaluate("window.ages")
         assert any(a > 400 for a, _ in ages), ages[-3:]
-        stale_shown = [(a, t) for a, t in ages if a > 220 and t != "—"]
+        stale_shown = [(a, t) for a, t in ages if a > 205 and t != "—"]
         assert not stale_shown, stale_shown[:5]
         assert page.locator('[data-guide="state"]').text_content() == "not-tracked"
     finally:
@@ -265,13 +274,16 @@ def test_every_screen_shows_the_same_view_of_a_frame(demo) -> None:
         page.goto(f"http://127.0.0.1:{server.port}/camera")
         page.wait_for_function("document.getElementById('light').dataset.frame")
         pills = panels = 0
-        for _ in range(20):
-            frame, text = page.evaluate(
+        for _ in range(300):  # until both were compared a few times (late states are skipped)
+            if pills >= 3 and panels >= 3:
+                break
+            frame, text, stale = page.evaluate(
                 "(() => { const l = document.getElementById('light');"
-                " return [Number(l.dataset.frame), l.textContent]; })()"
+                " return [Number(l.dataset.frame), l.textContent,"
+                " l.classList.contains('stale')]; })()"
             )
             v = views.get(frame)
-            if v is not None and v.errors is not None and "no update" not in text:
+            if v is not None and v.errors is not None and not stale:
                 assert f"{v.errors.distance_mm:.1f} mm" in text, (text, v)
                 assert text.startswith("ON TARGET" if v.state == "on" else "off target")
                 pills += 1
@@ -281,7 +293,7 @@ def test_every_screen_shows_the_same_view_of_a_frame(demo) -> None:
                 assert panel.startswith(guidance_markdown(views[shown])), panel
                 panels += 1
             page.wait_for_timeout(100)
-        assert pills > 0 and panels > 0, (pills, panels)
+        assert pills >= 3 and panels >= 3, (pills, panels)
     finally:
         page.close()
         th.call(task.cancel)
