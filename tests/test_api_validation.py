@@ -69,6 +69,7 @@ def test_huge_board_is_refused_while_tracking_goes_on(service) -> None:
 
     before = frames_in(2.0, lambda: time.sleep(0.05))
     answers = []
+
     def ask() -> None:  # paced like the quiet window: one request, then the same pause
         answers.append(post(server, "/api/calibration/intrinsics/start", body, timeout_s=1.0))
         time.sleep(0.05)
