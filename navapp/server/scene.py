@@ -68,7 +68,9 @@ CAMERA_VIEWS = (*HEAD_VIEWS, "coil")
 TOUCH_CSS = (
     "<style>.mantine-Button-root{min-height:44px;height:auto!important}"
     ".mantine-Input-input{min-height:44px!important}"
-    ".mantine-Tabs-tab,[role=tab]{min-height:44px!important}</style>"
+    ".mantine-Tabs-tab,[role=tab]{min-height:44px!important}"
+    ".mantine-ActionIcon-root,.mantine-CloseButton-root{min-width:44px!important;"
+    "min-height:44px!important}</style>"
 )
 
 
