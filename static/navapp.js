@@ -45,6 +45,7 @@ const navapp = {
   fmt(v, digits = 1, signed = false) {
     if (v === null || v === undefined) return "—";
     const t = v.toFixed(digits);
+    if (Number(t) === 0) return (0).toFixed(digits);  // never "-0.0"
     return signed && v > 0 ? `+${t}` : t;
   },
   // The pill and the status line of the other pages, from the same state the guide shows.
