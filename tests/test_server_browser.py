@@ -1,4 +1,5 @@
-"""The real thing: headless Chromium opens the page, renders the scene, clicks the brain.
+"""The real thing: headless Chromium opens the page, renders the scene, clicks the brain
+(Playwright's Python API driving Debian's Chromium).
 
 Skips when Debian's chromium is not installed (``.ci/run`` installs it).
 """
@@ -10,7 +11,7 @@ import time
 import cv2
 import numpy as np
 import pytest
-from cdp import CHROMIUM, Browser
+from browser import CHROMIUM, chromium
 
 from navapp.geometry import look_at_T_world_cam
 from navapp.server.app import AppThread, wait_until
@@ -18,8 +19,40 @@ from navapp.server.ar import viser_camera_pose
 from navapp.server.launch import demo_app
 from navapp.server.web import Server
 
-pytestmark = pytest.mark.skipif(not CHROMIUM.exists(), reason="chromium is not installed")
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(not CHROMIUM.exists(), reason="chromium is not installed"),
+]
 W, H = 1000, 700
+
+
+class Browser:
+    """One page of a headless Chromium under Playwright, at a viewport of ``width x height``."""
+
+    def __init__(self, url: str, width: int = W, height: int = H) -> None:
+        from playwright.sync_api import sync_playwright
+
+        self._pw = sync_playwright().start()
+        self._browser = chromium(self._pw)
+        self.page = self._browser.new_page(viewport={"width": width, "height": height})
+        self.page.set_default_timeout(120_000)  # software WebGL on a loaded machine
+        self.page.goto(url)
+
+    def evaluate(self, expression: str):
+        return self.page.evaluate(expression)
+
+    def screenshot(self) -> bytes:
+        return self.page.screenshot()
+
+    def click(self, x: float, y: float) -> None:
+        self.page.mouse.click(x, y)
+
+    def press(self, key: str) -> None:
+        self.page.keyboard.press(key)
+
+    def close(self) -> None:
+        self._browser.close()
+        self._pw.stop()
 
 
 @pytest.fixture(scope="module")
@@ -34,11 +67,11 @@ def service():
     th.stop()
 
 
-def test_browser_renders_scene_and_click_adds_target(service, tmp_path) -> None:
+def test_browser_renders_scene_and_click_proposes_a_target(service, tmp_path) -> None:
     th, server = service
     artifacts = tmp_path
     scene = server.scene
-    browser = Browser(f"http://127.0.0.1:{server.port}/viser/", W, H)
+    browser = Browser(f"http://127.0.0.1:{server.port}/viser/")
     try:
         assert wait_until(
             lambda: any(v.client.camera._state.image_height for v in scene.views.values()), 30
@@ -84,13 +117,15 @@ def test_browser_renders_scene_and_click_adds_target(service, tmp_path) -> None:
         assert img.std() > 10 and centre.std() > 5, "the canvas looks blank"
         assert brain_in_middle(img), "no brain at the centre of the view"
 
-        n = len(server.app.targets)
+        n, active = len(server.app.targets), server.app.active_id
         browser.click(w / 2, h / 2)
-        assert wait_until(lambda: len(server.app.targets) == n + 1, 10), "the click added nothing"
-        tid = server.app.active_id
+        assert wait_until(lambda: server.app.pending is not None, 10), "the click proposed nothing"
+        # A click proposes: no target is added, the active one stays, until it is confirmed.
+        assert len(server.app.targets) == n and server.app.active_id == active
         st = server.app.state
         T_world_mri = st.T_world_head @ st.T_head_mri
-        got = T_world_mri[:3, :3] @ server.app.targets[tid].point_mri + T_world_mri[:3, 3]
+        point_mri = server.app.pending.target.point_mri
+        got = T_world_mri[:3, :3] @ point_mri + T_world_mri[:3, 3]
         # The click was along the view's axis: the target lies on that line, on the cortex.
         d = T[:3, 2]
         off_axis = np.linalg.norm(np.cross(got - T[:3, 3], d))
@@ -112,8 +147,7 @@ def test_p_key_logs_a_pulse_also_from_the_3d_view(service) -> None:
         assert wait_until(lambda: browser.evaluate(loaded) is True, 30), "index did not load"
 
         def press() -> None:
-            for kind in ("keyDown", "keyUp"):
-                browser.send("Input.dispatchKeyEvent", type=kind, key="p", code="KeyP", text="p")
+            browser.press("p")
 
         n = len(app.pulses)
         browser.evaluate("document.body.focus()")
