@@ -296,6 +296,7 @@ class SceneView:
         g.add_html(TOUCH_CSS)
         tabs = g.add_tab_group()
         with tabs.add_tab("Guidance"):
+            g.add_markdown("[Treatment screen for the tablet: /guide](/guide)")
             self.gui_guidance = g.add_markdown("waiting for tracking")
             pulse = g.add_button("Log pulse (P)", color="orange")
             pulse.on_click(lambda e: self.app.call_soon(self._pulse, e.client))
