@@ -7,6 +7,7 @@ machine that finds viser's socket, and an unauthenticated LAN client of the Unit
 from __future__ import annotations
 
 import asyncio
+import ipaddress
 import json
 import os
 import re
@@ -313,3 +314,18 @@ def test_demo_on_all_interfaces_exposes_only_the_door_and_authenticated_streams(
     finally:
         proc.terminate()
         proc.wait(20)
+
+
+def test_link_on_all_interfaces_names_the_lan_address() -> None:
+    """Bound to all interfaces, the printed link and QR code carry an address a tablet can
+    open (not 127.0.0.1, which is the tablet itself), when the machine has one."""
+    from navapp.netaddr import _interface_addresses, lan_address
+
+    lan = lan_address()
+    others = [a for a in _interface_addresses() if not ipaddress.ip_address(a).is_loopback]
+    assert (lan is None) == (not others) or lan is not None
+    if lan is not None:
+        assert not ipaddress.ip_address(lan).is_loopback
+        server = Server.__new__(Server)
+        server.host, server.port, server.tls, server.token = "0.0.0.0", 8080, None, "t"
+        assert server.url == f"http://{lan}:8080/?token=t"

@@ -35,6 +35,7 @@ from navapp import session as session_io
 from navapp.calibration.boards import BoardError, BoardSpec
 from navapp.calibration.intrinsics import DEFAULT_MAX_VIEWS
 from navapp.cameras.browser import UnknownDeviceError, UploadError
+from navapp.netaddr import lan_address
 from navapp.server.app import AppError, NavApp, NotFoundError
 from navapp.server.devices import DeviceBusyError, DeviceHub, annotate_device
 from navapp.server.guard import DoorPolicy, guard_middleware
@@ -895,8 +896,12 @@ class Server:
 
     @property
     def url(self) -> str:
+        """The link to open (and the QR code's): on all interfaces, the LAN address, so a
+        tablet can scan it."""
         scheme = "https" if self.tls else "http"
-        host = "127.0.0.1" if self.host in ("0.0.0.0", "::") else self.host
+        host = self.host
+        if host in ("0.0.0.0", "::"):
+            host = lan_address() or "127.0.0.1"
         q = f"/?token={self.token}" if self.token else "/"
         return f"{scheme}://{host}:{self.port}{q}"
 
