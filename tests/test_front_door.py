@@ -323,7 +323,8 @@ def test_link_on_all_interfaces_names_the_lan_address() -> None:
 
     lan = lan_address()
     others = [a for a in _interface_addresses() if not ipaddress.ip_address(a).is_loopback]
-    assert (lan is None) == (not others) or lan is not None
+    if others:  # an interface with a LAN address: it is found
+        assert lan is not None
     if lan is not None:
         assert not ipaddress.ip_address(lan).is_loopback
         server = Server.__new__(Server)
