@@ -133,6 +133,7 @@ def test_off_always_shows_a_reason(demo) -> None:
     app = server.app
     before = app.active_id
     far = th.call(app.add_target_label, "O1", "far away")  # the coil stays over C3
+    th.call(app.set_active, far)  # adding a target does not make it the active one
     page = open_guide(browser, server, VIEWPORTS[0])
     try:
         page.wait_for_function(
