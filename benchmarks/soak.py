@@ -117,7 +117,7 @@ class Demo:
 
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
+            self.proc.terminate()  # the demo stops cleanly on SIGTERM as on SIGINT
             try:
                 self.proc.wait(20)
             except subprocess.TimeoutExpired:
@@ -199,6 +199,12 @@ class Figures:
 
     rss: list[tuple[float, float]] = field(default_factory=list)  # (s since start, MB)
     status: list[tuple[float, int, int]] = field(default_factory=list)  # (s, tracked, dropped)
+    clip_done_s: float | None = None  # when the simulated clip was all in memory
+
+    def warmup_end(self, warmup_s: float) -> float:
+        """The warm-up, made longer if the renderer was still sending the clip (loaded once,
+        a few tens of MB: not growth; on a busy machine it can take minutes)."""
+        return max(warmup_s, self.clip_done_s or 0.0)
 
     def minutes(self) -> list[dict]:
         rows = []
@@ -215,11 +221,14 @@ class Figures:
         return rows
 
     def summary(self, warmup_s: float) -> dict:
+        warmup_s = self.warmup_end(warmup_s)
         after = [(t, m) for t, m in self.rss if t >= warmup_s]
         slope = linear_fit([t for t, _ in after], [m for _, m in after])
         rates = [r["rate_per_s"] for r in self.minutes()]
         drops = [r["dropped"] for r in self.minutes()]
         return {
+            "warmup_end_min": warmup_s / 60,
+            "clip_done_min": None if self.clip_done_s is None else self.clip_done_s / 60,
             "warmup_rss_mb": after[0][1] if after else float("nan"),
             "end_rss_mb": self.rss[-1][1] if self.rss else float("nan"),
             "growth_mb_per_h": 3600 * slope,
@@ -236,7 +245,8 @@ def print_figures(fig: Figures, warmup_s: float, minutes: float) -> dict:
     for r in fig.minutes():
         print(f"{r['minute']:6d} {r['rate_per_s']:12.2f} {r['dropped']:8d} {r['rss_mb']:8.1f}")
     s = fig.summary(warmup_s)
-    print(f"\nsoak {minutes:g} min, warm-up {warmup_s / 60:g} min")
+    clip = "never" if s["clip_done_min"] is None else f"at {s['clip_done_min']:.1f} min"
+    print(f"\nsoak {minutes:g} min, warm-up {s['warmup_end_min']:.1f} min (clip in memory {clip})")
     print(f"  RSS after warm-up {s['warmup_rss_mb']:.1f} MB, at the end {s['end_rss_mb']:.1f} MB")
     print(
         f"  growth after warm-up (least squares): {s['growth_mb_per_h']:.2f} MB/h"
@@ -249,6 +259,15 @@ def print_figures(fig: Figures, warmup_s: float, minutes: float) -> dict:
     return s
 
 
+def clip_complete(status: dict) -> bool:
+    """Has the simulated rig received its whole clip (``clip_frames`` "n/n")?"""
+    for cam in status.get("cameras", {}).values():
+        n, _, total = str(cam.get("source", {}).get("clip_frames", "1/1")).partition("/")
+        if n != total:
+            return False
+    return True
+
+
 def soak(demo: Demo, minutes: float, sample_s: float, fig: Figures) -> None:
     """Sample RSS every ``sample_s`` and the status every minute until ``minutes`` are up."""
     assert demo.proc is not None
@@ -259,10 +278,13 @@ def soak(demo: Demo, minutes: float, sample_s: float, fig: Figures) -> None:
         if m is None or demo.proc.poll() is not None:
             raise RuntimeError("the demo exited:\n" + "\n".join(demo.log[-20:]))
         fig.rss.append((t, m))
-        if t >= next_status:
+        if t >= next_status or fig.clip_done_s is None:
             st = demo.status()
-            if st is not None:
+            if st is not None and fig.clip_done_s is None and clip_complete(st):
+                fig.clip_done_s = t
+            if st is not None and t >= next_status:
                 fig.status.append((t, int(st["frames_tracked"]), int(st["frames_dropped"])))
+        if t >= next_status:
             next_status += 60
             print(f"  {t / 60:5.1f} min  RSS {m:7.1f} MB", flush=True)
         time.sleep(max(0.0, min(sample_s, 60 * minutes - (time.monotonic() - t0))))
@@ -292,6 +314,8 @@ def main() -> None:
     ap.add_argument("--env", action="append", default=[], help="KEY=VALUE for the demo")
     ap.add_argument("--json", help="also write the figures to this JSON file")
     a = ap.parse_args()
+    # Run in the background, SIGINT is ignored: SIGTERM must still stop what was started.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     if not CHROMIUM.exists():
         raise SystemExit(f"{CHROMIUM}: not found (apt-get install chromium)")
 
