@@ -34,6 +34,7 @@ from navapp.cameras.frames import FrameSet, now_s
 from navapp.cameras.live_recording import LiveRecorder
 from navapp.config import CameraModel, Rig, RigError, load_rig, rig_to_dict
 from navapp.geometry import inv_T
+from navapp.memory import release_periodically
 from navapp.server.calibrate import CalibrationSteps
 from navapp.server.errors import AppError, NotFoundError
 from navapp.server.live import LiveNavigator, NavState, mri_ray
@@ -266,6 +267,8 @@ class NavApp:
             asyncio.create_task(self._track(), name="track"),
             asyncio.create_task(self.loop_lag.run(), name="loop-lag"),
         ]
+        # Freed heap pages back to the OS once a minute (navapp/memory.py says why).
+        self._tasks.append(asyncio.create_task(release_periodically(self.view_pool)))
 
     async def stop(self) -> None:
         if self.recorder is not None:
