@@ -26,6 +26,7 @@ import sys
 import tempfile
 import threading
 import time
+import urllib.parse
 import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -145,10 +146,11 @@ class Viewer:
 
 
 class Clients:
-    """A Unity JSON-lines reader and a pyigtl client; each reconnects if dropped."""
+    """A Unity JSON-lines reader and a pyigtl client; each reconnects if dropped. With a
+    token (off loopback) the Unity client authenticates first, as docs/streams.md says."""
 
-    def __init__(self, unity_port: int, igtl_port: int) -> None:
-        self.unity_port, self.igtl_port = unity_port, igtl_port
+    def __init__(self, unity_port: int, igtl_port: int, token: str | None = None) -> None:
+        self.unity_port, self.igtl_port, self.token = unity_port, igtl_port, token
         self.stop = threading.Event()
         self.unity_lines = 0
         self.igtl_messages = 0
@@ -168,6 +170,9 @@ class Clients:
             try:
                 with socket.create_connection(("127.0.0.1", self.unity_port), 10) as s:
                     s.settimeout(10)
+                    if self.token:
+                        s.sendall(json.dumps({"command": "auth", "token": self.token}).encode())
+                        s.sendall(b"\n")
                     with s.makefile("rb") as f:
                         for _ in f:
                             self.unity_lines += 1
@@ -329,7 +334,8 @@ def main() -> None:
         query = demo.url[len(base) :].lstrip("/")
         print(f"demo pid {demo.proc.pid} at {base}; env {demo.env or '{}'}", flush=True)
         viewers = [Viewer(f"{base}/viser/{query}"), Viewer(f"{base}/side{query}")]
-        clients = Clients(demo.unity_port, demo.igtl_port).start()
+        token = urllib.parse.parse_qs(urllib.parse.urlsplit(demo.url).query).get("token")
+        clients = Clients(demo.unity_port, demo.igtl_port, token[0] if token else None).start()
         soak(demo, a.minutes, a.sample_s, fig)
     finally:
         if clients is not None:
