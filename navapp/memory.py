@@ -1,12 +1,11 @@
-"""Give freed heap memory back to the OS, so a process that runs for hours stays flat.
+"""Give freed heap pages back to the OS, so a long run's resident size shows what is in use.
 
 Why (benchmarks/soak.py, README "Long runs"): every frame set allocates and frees large
 short-lived buffers in several threads (decoded frames, AprilTag's work images, JPEG
-encodes). glibc keeps what those threads free in its per-thread arenas; fragmented, it is
-rarely handed back, so the resident size of the demo crept up about 1 MB a minute while the
-Python heap (tracemalloc) stayed flat. ``malloc_trim(0)`` returns the free pages of every
-arena; once a minute it costs a few milliseconds on a worker thread. Elsewhere than glibc
-this is a no-op.
+encodes), and glibc keeps the pages those threads free in its per-thread arenas: after 7
+minutes of the demo ~30 MB lay free inside them, and a ``malloc_trim(0)`` released 16 MB of
+RSS. Trimming once a minute returns them; it does not stop the steady growth the soak still
+measures (memory the AprilTag C library does not free). Elsewhere than glibc: a no-op.
 """
 
 from __future__ import annotations
