@@ -34,19 +34,11 @@ from pathlib import Path
 import numpy as np
 import pyigtl
 
-CHROMIUM = Path("/usr/lib/chromium/chromium")
-CHROMIUM_FLAGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--window-size=1024,768",
-]
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "tests"))  # tests/browser.py: Debian's Chromium and its flags
+from browser import CHROMIUM, FLAGS  # noqa: E402
+
+CHROMIUM_FLAGS = ["--headless", *FLAGS, "--window-size=1024,768"]
 
 
 def free_port() -> int:

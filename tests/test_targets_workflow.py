@@ -7,8 +7,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 import pytest
+from test_session import target  # one test target for the journal tests
 
 from navapp.anatomy import Anatomy
 from navapp.config import rig_from_dict
@@ -28,18 +28,6 @@ from navapp.targeting import (
 @pytest.fixture(scope="module")
 def anatomy() -> Anatomy:
     return Anatomy.load_template()
-
-
-def target(name: str, x: float = 0.03) -> Target:
-    return Target(
-        name,
-        np.array([x, 0.01, 0.06]),
-        np.array([x + 0.01, 0.01, 0.085]),
-        np.array([-0.37139068, 0.0, -0.92847669]),
-        np.array([0.0, -1.0, 0.0]),
-        np.array([0.37139068, 0.0, 0.92847669]),
-        "test",
-    )
 
 
 def same_targets(a: dict[str, Target], b: dict[str, Target]) -> None:
