@@ -465,9 +465,20 @@ def test_default_view_frames_the_head_and_view_buttons_move_the_camera(service) 
             looks[name] = np.asarray(cam.position).copy()
         assert min(np.linalg.norm(a - b) for a in looks.values() for b in looks.values()
                    if a is not b) > 0.1  # fmt: skip
+
         # Down the coil: the eye on the coil's axis, behind it, looking along +z.
-        th.call(scene.set_camera_view, cid, "coil")
-        T_wc = server.app.state.T_world_coil
+        def down_the_coil() -> np.ndarray | None:
+            """The coil pose the view was set from (the simulated hand hides it at times)."""
+            st = server.app.state
+            try:
+                th.call(scene.set_camera_view, cid, "coil")
+            except AppError:
+                return None
+            return st.T_world_coil if st is server.app.state else None
+
+        poses: list[np.ndarray] = []
+        assert wait_until(lambda: poses.append(down_the_coil()) or poses[-1] is not None, 30)
+        T_wc = poses[-1]
         look = np.asarray(cam.look_at) - np.asarray(cam.position)
         assert look @ T_wc[:3, 2] / np.linalg.norm(look) > 0.99
         offset = np.asarray(cam.position) - T_wc[:3, 3]

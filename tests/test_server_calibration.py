@@ -151,7 +151,7 @@ def test_camera_check_finds_the_moved_camera_and_reestimates_it(tmp_path):
         lines = step.to_json()["check"]["lines"]
         print("camera check:", *lines, sep="\n  ")
         assert step.check.moved == ["cam1"], lines
-        assert "cam1" in server.scene.gui_cal_ext.content
+        assert wait_until(lambda: "cam1" in server.scene.gui_cal_ext.content, 10)  # panel tick
         code, body = _post(server, "/api/calibration/extrinsics/apply")
         assert code == 200 and body["applied"] == ["cam1"]
         for name in ("cam0", "cam2"):
