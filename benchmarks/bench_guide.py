@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]  # this checkout's navapp, tests/browser.py
 from browser import chromium  # noqa: E402
 
-from navapp.server.app import AppThread, wait_until  # noqa: E402
+from navapp.server.app import AppThread  # noqa: E402
 from navapp.server.launch import demo_app  # noqa: E402
 from navapp.server.web import Server  # noqa: E402
 
@@ -64,7 +64,7 @@ def main() -> None:
     server = th.start(180)
     app = server.app
     src = app.source
-    assert wait_until(lambda: src.frames_rendered >= src.frames_total, 600), "clip not rendered"
+    assert src.wait_frames(src.frames_total, 600), "clip not rendered"
     try:
         with sync_playwright() as p:
             browser = chromium(p)

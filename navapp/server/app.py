@@ -373,8 +373,8 @@ class NavApp:
         return tid
 
     def add_target_label(self, label: str, name: str | None = None) -> str:
-        label = _checked_text(str(label).strip(), "label", MAX_LABEL_CHARS)
-        name = _checked_text(name.strip(), "name") if name else None
+        label = checked_text(str(label).strip(), "label", MAX_LABEL_CHARS)
+        name = checked_text(name.strip(), "name") if name else None
         try:
             t = target_from_label(self.anatomy, label, name or None)
         except AnatomyError as e:
@@ -391,7 +391,7 @@ class NavApp:
         problem = cortex_offset_problem(self.anatomy, p, self.max_target_offset_mm)
         if problem:
             raise AppError(problem)
-        n = _checked_text(name.strip(), "name") if name else ""
+        n = checked_text(name.strip(), "name") if name else ""
         t = target_from_cortex_point(self.anatomy, p, n)
         return t if n else t.renamed(self._default_name(t))
 
@@ -454,7 +454,7 @@ class NavApp:
     def confirm_pending(self, name: str | None = None) -> str:
         """The pending target becomes a target (not the active one: that is chosen)."""
         p = self._pending_or_error()
-        n = _checked_text(name.strip(), "name") if name else ""
+        n = checked_text(name.strip(), "name") if name else ""
         t = p.target.renamed(n or default_target_name(self.session.state.next_id, p.near))
         tid = f"t{self.session.state.next_id}"
         self.session.target_confirmed(tid, t, self.active_id)
@@ -484,7 +484,7 @@ class NavApp:
 
     def rename_target(self, tid: str, name: str) -> None:
         self.get_target(tid)
-        name = _checked_text(str(name).strip(), "name")
+        name = checked_text(str(name).strip(), "name")
         if not name:
             raise AppError("name: a target name cannot be empty")
         self.session.target_renamed(tid, name)
@@ -582,7 +582,7 @@ class NavApp:
     # ---- pulses -------------------------------------------------------------------------
     def log_pulse(self, label: str = "") -> StimulationEvent:
         """Record a pulse with this frame's poses; fsync'd to the journal before returning."""
-        label = _checked_text(label, "label", MAX_PULSE_LABEL_CHARS)
+        label = checked_text(label, "label", MAX_PULSE_LABEL_CHARS)
         st = self.state
         target = self.targets.get(self.active_id) if self.active_id else None
         ev = stimulation_event(
@@ -796,7 +796,7 @@ class NavApp:
         }
 
 
-def _checked_text(text: str, field: str, max_chars: int = MAX_NAME_CHARS) -> str:
+def checked_text(text: str, field: str, max_chars: int = MAX_NAME_CHARS) -> str:
     """``text`` if it can be a name or label, else an ``AppError`` naming ``field``."""
     problem = text_problem(text, field, max_chars)
     if problem:

@@ -36,13 +36,12 @@ from navapp.calibration.boards import BoardError, BoardSpec
 from navapp.calibration.intrinsics import DEFAULT_MAX_VIEWS
 from navapp.cameras.browser import UnknownDeviceError, UploadError
 from navapp.netaddr import lan_address
-from navapp.server.app import AppError, NavApp, NotFoundError
+from navapp.server.app import AppError, NavApp, NotFoundError, checked_text
 from navapp.server.devices import DeviceBusyError, DeviceHub, annotate_device
 from navapp.server.guard import DoorPolicy, guard_middleware
 from navapp.server.live_channel import live_socket
 from navapp.server.scene import VIEWER_KEY_RE, VIEWER_PATH, SceneView
 from navapp.server.views import annotate
-from navapp.targeting import text_problem
 
 STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
 SCENE_URL = "http://viser"  # the host is a placeholder: the connector's Unix socket decides
@@ -266,9 +265,7 @@ def _name_field(data: dict) -> str | None:
         return None
     if not isinstance(name, str):
         raise AppError("name: expected a string")
-    problem = text_problem(name.strip(), "name")
-    if problem:
-        raise AppError(problem)
+    checked_text(name.strip(), "name")
     return name
 
 
@@ -425,10 +422,7 @@ async def import_targets(request: web.Request) -> web.Response:
     except UnicodeDecodeError as e:
         raise AppError(f"targets CSV: not UTF-8 text (byte {e.start})") from None
     app = request.app[APP_KEY]
-    where = request.query.get("name", "targets.csv")
-    problem = text_problem(where, "name", 200)
-    if problem:
-        raise AppError(problem)
+    where = checked_text(request.query.get("name", "targets.csv"), "name", 200)
     ids = await app.import_targets_csv(text, where)
     return web.json_response({"imported": ids, **app.targets_json()}, status=201)
 
