@@ -29,6 +29,8 @@ from typing import Any
 
 from aiohttp import web
 
+from navapp.netaddr import is_loopback
+
 COOKIE = "navapp_token"
 SAFE_METHODS = frozenset({"GET", "HEAD"})
 WILDCARDS = frozenset({"0.0.0.0", "::", ""})
@@ -92,7 +94,7 @@ class DoorPolicy:
         """Why a ``Host`` header is not this server's, or None."""
         if not host:
             return "Host header missing"
-        parsed = split_host(host, 443 if self.tls else 80)
+        parsed = split_host(host, _default(self.scheme))
         if parsed is None:
             return f"Host {host[:80]!r}: not a host name"
         name, port = parsed
@@ -108,13 +110,13 @@ class DoorPolicy:
     def _our_name(self, name: str) -> bool:
         """``localhost``, an --allow-host name, the bound name or address, a loopback
         address, or any address when bound to all interfaces (addresses cannot rebind)."""
-        if name == "localhost" or name in self.allowed_names:
+        if is_loopback(name) or name in self.allowed_names:
             return True
         bound = self.bind_host.lower()
         ip = _ip(name)
         if ip is None:
             return name == bound
-        return ip.is_loopback or bound in WILDCARDS or ip == _ip(bound)
+        return bound in WILDCARDS or ip == _ip(bound)
 
     def origin_refusal(self, request: web.Request) -> str | None:
         """Why a state-changing request or websocket did not come from this server's pages."""
@@ -129,7 +131,7 @@ class DoorPolicy:
                 return None
             return f"{what}: sent by a page of another site (Sec-Fetch-Site: {site[:20]})"
         u = urllib.parse.urlsplit(origin)
-        own = split_host(request.host, 443 if self.tls else 80)
+        own = split_host(request.host, _default(self.scheme))
         try:
             theirs = (u.scheme, (u.hostname or "").rstrip("."), u.port or _default(u.scheme))
         except ValueError:
