@@ -24,9 +24,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]  # this checkout's navapp, tests/browser.py
 from browser import chromium  # noqa: E402
 
-from navapp.server.app import AppThread  # noqa: E402
 from navapp.server.launch import demo_app  # noqa: E402
-from navapp.server.web import Server  # noqa: E402
+from navapp.server.service.app import AppThread  # noqa: E402
+from navapp.server.web.server import Server  # noqa: E402
 
 
 def stats(name: str, ms: np.ndarray) -> str:

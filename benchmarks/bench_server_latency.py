@@ -21,9 +21,9 @@ import viser
 import websockets
 
 from navapp.geometry import quat_wxyz_from_R
-from navapp.server.app import AppThread, wait_until
 from navapp.server.launch import demo_app
-from navapp.server.web import Server
+from navapp.server.service.app import AppThread, wait_until
+from navapp.server.web.server import Server
 
 
 def camera_message(T: np.ndarray) -> bytes:

@@ -24,9 +24,9 @@ import time
 import numpy as np
 import pyigtl
 
-from navapp.server.app import AppThread, wait_until
 from navapp.server.launch import demo_app
-from navapp.server.web import Server
+from navapp.server.service.app import AppThread, wait_until
+from navapp.server.web.server import Server
 from navapp.streams import StreamHub, igtl, unity
 
 

@@ -6,9 +6,9 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
-from navapp.server.app import AppThread, wait_until
 from navapp.server.launch import demo_app
-from navapp.server.web import Server
+from navapp.server.service.app import AppThread, wait_until
+from navapp.server.web.server import Server
 
 
 @contextmanager

@@ -17,8 +17,8 @@ import simplejpeg
 from apiclient import send
 from live import demo_server
 
-from navapp.server.app import LoopLag, wait_until
-from navapp.server.web import MAX_JSON_BYTES, Server
+from navapp.server.service.app import LoopLag, wait_until
+from navapp.server.web.server import MAX_JSON_BYTES, Server
 from navapp.session import csv_text_cell, csv_text_value, read_targets_csv
 from navapp.targeting import cortex_offset_problem, text_problem
 

@@ -23,10 +23,10 @@ import aiohttp
 import pytest
 import viser
 
-from navapp.server.app import AppThread, wait_until
-from navapp.server.guard import DoorPolicy, split_host
 from navapp.server.launch import demo_app
-from navapp.server.web import Server
+from navapp.server.service.app import AppThread, wait_until
+from navapp.server.web.guard import DoorPolicy, split_host
+from navapp.server.web.server import Server
 from navapp.streams import StreamHub
 
 VISER_PROTO = f"viser-v{viser.__version__}"

@@ -22,8 +22,8 @@ import simplejpeg
 from apiclient import JSON, Answer, send
 from live import demo_server
 
-from navapp.server.app import wait_until
-from navapp.server.web import Server
+from navapp.server.service.app import wait_until
+from navapp.server.web.server import Server
 
 SEED = 20250110
 REQUESTS = 400

@@ -13,9 +13,9 @@ from concurrent.futures import ThreadPoolExecutor
 import pytest
 from browser import CHROMIUM, chromium
 
-from navapp.server.app import AppThread, wait_until
 from navapp.server.launch import demo_app
-from navapp.server.web import Server
+from navapp.server.service.app import AppThread, wait_until
+from navapp.server.web.server import Server
 
 pytestmark = [
     pytest.mark.slow,

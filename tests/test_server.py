@@ -22,10 +22,10 @@ import websockets
 from live import demo_server
 
 from navapp.geometry import inv_T, look_at_T_world_cam, project_points, quat_wxyz_from_R
-from navapp.server.app import AppError, AppThread, wait_until
-from navapp.server.ar import three_js_pixel, virtual_camera
-from navapp.server.mailbox import Broadcast, Mailbox
-from navapp.server.web import Server, build_web_app
+from navapp.server.scene.ar import three_js_pixel, virtual_camera
+from navapp.server.service.app import AppError, AppThread, wait_until
+from navapp.server.service.mailbox import Broadcast, Mailbox
+from navapp.server.web.server import Server, build_web_app
 
 
 def test_mailbox_keeps_only_the_latest() -> None:
@@ -283,7 +283,7 @@ def test_token_is_required_off_loopback(service) -> None:
     th, server = service
     from aiohttp import web
 
-    from navapp.server.guard import DoorPolicy
+    from navapp.server.web.guard import DoorPolicy
 
     policy = DoorPolicy("127.0.0.1", 0, token="s3cret")
 

@@ -14,10 +14,10 @@ import pytest
 from browser import CHROMIUM, chromium
 
 from navapp.geometry import look_at_T_world_cam
-from navapp.server.app import AppThread, wait_until
-from navapp.server.ar import viser_camera_pose
 from navapp.server.launch import demo_app
-from navapp.server.web import Server
+from navapp.server.scene.ar import viser_camera_pose
+from navapp.server.service.app import AppThread, wait_until
+from navapp.server.web.server import Server
 
 pytestmark = [
     pytest.mark.slow,

@@ -23,9 +23,9 @@ from navapp.calibration.intrinsics import load_intrinsics
 from navapp.cameras.webcam import WebcamSource, WebcamSpec
 from navapp.config import rig_from_dict
 from navapp.geometry import inv_T, make_T, rotation_angle_rad, so3_exp
-from navapp.server.app import AppError, AppThread, NavApp, wait_until
 from navapp.server.launch import demo_app
-from navapp.server.web import Server
+from navapp.server.service.app import AppError, AppThread, NavApp, wait_until
+from navapp.server.web.server import Server
 from tests.conftest import RIG_DICT
 from tests.test_intrinsics import CHESS, K_TRUE, ChessboardCamera, H, W
 

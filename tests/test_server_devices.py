@@ -27,9 +27,9 @@ from navapp.cameras.live_recording import LiveRecorder
 from navapp.cameras.recording import Recording
 from navapp.geometry import inv_T, project_points
 from navapp.offline import track_to_file
-from navapp.server.app import AppThread, wait_until
 from navapp.server.launch import demo_app
-from navapp.server.web import Server
+from navapp.server.service.app import AppThread, wait_until
+from navapp.server.web.server import Server
 from navapp.sim import SimScene
 from navapp.sim.presets import CameraSpec, Events, get_params
 

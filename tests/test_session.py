@@ -384,7 +384,7 @@ def test_session_folder_keeps_the_rig_and_warns_when_it_changes(tmp_path: Path) 
 
     from navapp.anatomy import Anatomy
     from navapp.config import load_rig, rig_to_dict
-    from navapp.server.app import NavApp
+    from navapp.server.service.app import NavApp
     from navapp.sim.scene import SimScene
 
     rig, anatomy, folder = SimScene("paper", 1).rig, Anatomy.load_template(), tmp_path / "session"
@@ -416,8 +416,8 @@ def test_session_folder_keeps_the_rig_and_warns_when_it_changes(tmp_path: Path) 
 
 
 def test_digitized_points_survive_a_restart_before_acceptance(tmp_path: Path) -> None:
-    from navapp.server.app import AppThread, wait_until
     from navapp.server.launch import demo_app
+    from navapp.server.service.app import AppThread, wait_until
 
     folder = tmp_path / "session"
 

@@ -13,7 +13,7 @@ Each device is one more camera, named by its page, with its own intrinsics:
   pose is fitted to.
 
 The device's pose is not calibrated: the head tags it sees give it each frame
-(``navapp.server.devices``). This module only checks what arrives: a known device, a
+(``navapp.server.service.devices``). This module only checks what arrives: a known device, a
 decodable JPEG, of the device's size.
 """
 

@@ -15,8 +15,8 @@ import numpy as np
 from navapp.anatomy import Anatomy
 from navapp.geometry import transform_points
 from navapp.netaddr import is_loopback
-from navapp.server.app import NavApp
-from navapp.server.web import Server, new_token, self_signed_context
+from navapp.server.service.app import NavApp
+from navapp.server.web.server import Server, new_token, self_signed_context
 from navapp.streams import StreamHub
 from navapp.targeting import OnTargetThresholds, Target
 

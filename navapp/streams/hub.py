@@ -18,16 +18,16 @@ from typing import TYPE_CHECKING
 
 from navapp.cameras.frames import now_s
 from navapp.netaddr import is_loopback
-from navapp.server.app import AppError
+from navapp.server.service.app import AppError
 from navapp.streams import igtl, unity
 from navapp.streams.fanout import Client, Limits
 from navapp.streams.igtl import IgtlServer
 from navapp.streams.tcp import UnityServer
 
 if TYPE_CHECKING:
-    from navapp.server.app import NavApp
     from navapp.server.live import NavState
-    from navapp.server.web import Server
+    from navapp.server.service.app import NavApp
+    from navapp.server.web.server import Server
 
 
 DEFAULT_UNITY_PORT = 5005

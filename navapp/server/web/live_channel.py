@@ -20,8 +20,8 @@ from aiohttp import web
 
 from navapp.cameras.frames import now_s
 from navapp.guidance import FRESH_S, pulse_summary
-from navapp.server.app import NavApp
 from navapp.server.live import NavState
+from navapp.server.service.app import NavApp
 
 MAX_EVENTS = 32
 

@@ -35,10 +35,10 @@ from navapp.cameras.live_recording import LiveRecorder
 from navapp.config import CameraModel, Rig, RigError, load_rig, rig_to_dict
 from navapp.geometry import inv_T
 from navapp.memory import release_periodically
-from navapp.server.calibrate import CalibrationSteps
-from navapp.server.errors import AppError, NotFoundError
 from navapp.server.live import LiveNavigator, NavState, mri_ray
-from navapp.server.mailbox import Broadcast, Mailbox
+from navapp.server.service.calibrate import CalibrationSteps
+from navapp.server.service.errors import AppError, NotFoundError
+from navapp.server.service.mailbox import Broadcast, Mailbox
 from navapp.session import (
     PendingTarget,
     Registration,

@@ -36,14 +36,14 @@ from navapp.calibration.boards import BoardError, BoardSpec
 from navapp.calibration.intrinsics import DEFAULT_MAX_VIEWS
 from navapp.cameras.browser import UnknownDeviceError, UploadError
 from navapp.netaddr import lan_address
-from navapp.server.app import AppError, NavApp, NotFoundError, checked_text
-from navapp.server.devices import DeviceBusyError, DeviceHub, annotate_device
-from navapp.server.guard import DoorPolicy, guard_middleware
-from navapp.server.live_channel import live_socket
-from navapp.server.scene import VIEWER_KEY_RE, VIEWER_PATH, SceneView
-from navapp.server.views import annotate
+from navapp.server.scene.view import VIEWER_KEY_RE, VIEWER_PATH, SceneView
+from navapp.server.service.app import AppError, NavApp, NotFoundError, checked_text
+from navapp.server.service.devices import DeviceBusyError, DeviceHub, annotate_device
+from navapp.server.service.views import annotate
+from navapp.server.web.guard import DoorPolicy, guard_middleware
+from navapp.server.web.live_channel import live_socket
 
-STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
+STATIC_DIR = Path(__file__).resolve().parents[3] / "static"
 SCENE_URL = "http://viser"  # the host is a placeholder: the connector's Unix socket decides
 STREAM_FPS = 15.0
 MAX_JSON_BYTES = 64 * 1024

@@ -48,7 +48,7 @@ from navapp.calibration.intrinsics import (
 )
 from navapp.cameras.frames import FrameSet
 from navapp.config import CameraModel, Rig
-from navapp.server.errors import AppError
+from navapp.server.service.errors import AppError
 from navapp.tracking.detect import TagDetector, make_detector
 
 KEEP_MIN_DISTANCE = 0.05  # a view is kept when its board moments differ this much from all

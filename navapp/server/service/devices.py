@@ -33,7 +33,7 @@ from navapp.cameras.frames import CameraFrame, now_s
 from navapp.config import Rig
 from navapp.geometry import as_list, inv_T, project_points
 from navapp.server.live import NavState
-from navapp.server.views import (
+from navapp.server.service.views import (
     BRAIN_ALPHA,
     STIM_BGR,
     TAG_BGR,

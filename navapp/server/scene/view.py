@@ -31,10 +31,10 @@ from navapp.cameras.frames import now_s
 from navapp.config import CameraModel, Rig
 from navapp.geometry import quat_wxyz_from_R
 from navapp.guidance import guidance_markdown
-from navapp.server.app import AppError, NavApp, NotFoundError
-from navapp.server.ar import VirtualCamera, Warper, virtual_camera, viser_camera_pose
 from navapp.server.live import NavState
-from navapp.server.viser_seal import SealedViser
+from navapp.server.scene.ar import VirtualCamera, Warper, virtual_camera, viser_camera_pose
+from navapp.server.service.app import AppError, NavApp, NotFoundError
+from navapp.server.web.viser_seal import SealedViser
 
 GREEN = (40, 200, 90)
 AMBER = (240, 170, 30)
