@@ -18,7 +18,8 @@ from apiclient import send
 from live import demo_server
 
 from navapp.server.service.app import LoopLag, wait_until
-from navapp.server.web.server import MAX_JSON_BYTES, Server
+from navapp.server.web.request import MAX_JSON_BYTES
+from navapp.server.web.server import Server
 from navapp.session import csv_text_cell, csv_text_value, read_targets_csv
 from navapp.targeting import cortex_offset_problem, text_problem
 

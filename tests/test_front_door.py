@@ -179,7 +179,7 @@ def test_no_port_but_the_front_door_and_streams_listens(service) -> None:
 def test_viser_socket_refuses_requests_without_the_secret(service) -> None:
     """A process that finds viser's private socket still gets nothing without the secret."""
     _, server, _ = service
-    sealed = server.scene.sealed
+    sealed = server.sealed
     assert oct(sealed.folder.stat().st_mode & 0o777) == "0o700"
 
     async def main() -> tuple[int, int, bool]:

@@ -288,7 +288,7 @@ def test_every_screen_shows_the_same_view_of_a_frame(demo) -> None:
                 assert f"{v.errors.distance_mm:.1f} mm" in text, (text, v)
                 assert text.startswith("ON TARGET" if v.state == "on" else "off target")
                 pills += 1
-            panel = server.scene.gui_guidance.content
+            panel = server.scene.panels.gui_guidance.content
             shown = int(panel.rsplit("(frame ", 1)[1].split(")")[0])
             if shown in views:
                 assert panel.startswith(guidance_markdown(views[shown])), panel

@@ -196,7 +196,7 @@ def test_click_on_screen_marks_target_on_cortex_under_pixel(service) -> None:
         yy, xx = np.mgrid[: cam.height, : cam.width]
         g = np.exp(-((xx - uv_img[0]) ** 2 + (yy - uv_img[1]) ** 2) / (2 * 2.0**2))
         blob[..., 1] = np.round(255 * g)
-        warped = scene.warper.warp(cam, blob, v)[..., 1].astype(float)
+        warped = scene.ar.warper.warp(cam, blob, v)[..., 1].astype(float)
         ys, xs = np.mgrid[: v.height, : v.width]
         centroid = np.array([(warped * xs).sum(), (warped * ys).sum()]) / warped.sum()
         rendered = three_js_pixel(sent["fov_rad"], v.width, v.height, cam.T_world_cam, p_world)
@@ -288,7 +288,7 @@ def test_token_is_required_off_loopback(service) -> None:
     policy = DoorPolicy("127.0.0.1", 0, token="s3cret")
 
     async def start() -> tuple[web.AppRunner, int]:
-        runner = web.AppRunner(build_web_app(server.app, server.scene, policy))
+        runner = web.AppRunner(build_web_app(server.app, server.scene, server.sealed, policy))
         await runner.setup()
         site = web.TCPSite(runner, "127.0.0.1", 0)
         await site.start()
@@ -385,7 +385,7 @@ def test_reload_or_reconnect_restores_the_view(service) -> None:
         assert view.sent["ar"]["camera"] == "cam1" and view.dropdown.value == "AR cam1"
         assert scene.views[cid_b].mode == "3D" and "ar" not in scene.views[cid_b].sent
         th.call(scene.set_view, cid_a2, "3D")
-        assert scene.saved_views["tabA"] == "3D"
+        assert scene.clients.saved_views["tabA"] == "3D"
     finally:
         a2.thread.stop()
         b.thread.stop()

@@ -17,6 +17,7 @@ from navapp.geometry import look_at_T_world_cam
 from navapp.server.launch import demo_app
 from navapp.server.scene.ar import viser_camera_pose
 from navapp.server.service.app import AppThread, wait_until
+from navapp.server.viser_private import client_camera
 from navapp.server.web.server import Server
 
 pytestmark = [
@@ -74,7 +75,7 @@ def test_browser_renders_scene_and_click_proposes_a_target(service, tmp_path) ->
     browser = Browser(f"http://127.0.0.1:{server.port}/viser/")
     try:
         assert wait_until(
-            lambda: any(v.client.camera._state.image_height for v in scene.views.values()), 30
+            lambda: any(client_camera(v.client).image_height for v in scene.views.values()), 30
         ), "the page never connected to the scene"
         _cid, view = next(iter(scene.views.items()))
         # Look straight down at the tracked head from 35 cm, so the brain fills the centre.

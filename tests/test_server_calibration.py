@@ -145,13 +145,14 @@ def test_camera_check_finds_the_moved_camera_and_reestimates_it(tmp_path):
         code, body = _post(server, "/api/calibration/extrinsics/start", {"frames": 2})
         assert code == 400 and "frames: 2" in body["error"]
         # The GUI's button: collects, then checks on its own.
-        th.call(server.scene._cal, "extrinsics/start", None)
+        th.call(server.scene.panels.calibration.press, "extrinsics/start", None)
         step = app.calibration.extrinsics
         assert wait_until(lambda: step.check is not None, 180), step.to_json()
         lines = step.to_json()["check"]["lines"]
         print("camera check:", *lines, sep="\n  ")
         assert step.check.moved == ["cam1"], lines
-        assert wait_until(lambda: "cam1" in server.scene.gui_cal_ext.content, 10)  # panel tick
+        panel = server.scene.panels.calibration
+        assert wait_until(lambda: "cam1" in panel.gui_cal_ext.content, 10)  # panel tick
         code, body = _post(server, "/api/calibration/extrinsics/apply")
         assert code == 200 and body["applied"] == ["cam1"]
         for name in ("cam0", "cam2"):
@@ -162,7 +163,7 @@ def test_camera_check_finds_the_moved_camera_and_reestimates_it(tmp_path):
         assert err_mm < 1.0 and err_deg < 0.1
         assert "extrinsics" in app.rig.extra["calibration"]
         # The frusta follow, tracking goes on with the fixed rig.
-        pos = server.scene.h["/cameras/cam1"].position
+        pos = server.scene.bodies.h["/cameras/cam1"].position
         assert np.allclose(pos, app.rig.camera("cam1").T_world_cam[:3, 3], atol=1e-6)
         n = app.frames_tracked
         assert wait_until(lambda: app.frames_tracked > n + 5, 30)

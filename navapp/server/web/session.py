@@ -1,0 +1,107 @@
+"""What the session folder records, over HTTP: pulses, the registration steps, the
+session's exports (targets and pulses as CSV and JSON) and live recordings."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import json
+from collections.abc import Callable
+from typing import Any
+
+from aiohttp import web
+
+from navapp import session as session_io
+from navapp.server.service.errors import AppError, NotFoundError
+from navapp.server.web.request import APP_KEY, read_json
+
+
+async def pulse(request: web.Request) -> web.Response:
+    data = await read_json(request)
+    label = data.get("label", "")
+    if not isinstance(label, str):
+        raise AppError("label: expected a string")
+    ev = request.app[APP_KEY].log_pulse(label)
+    return web.json_response(ev.to_json(), status=201)
+
+
+async def pulses(request: web.Request) -> web.Response:
+    return web.json_response([p.to_json() for p in request.app[APP_KEY].pulses])
+
+
+async def registration(request: web.Request) -> web.Response:
+    app = request.app[APP_KEY]
+    action = request.match_info.get("action")
+    if request.method == "GET":
+        return web.json_response(app.registration.to_json())
+    data = await read_json(request)
+    if action == "fiducial":
+        name = data.get("name")
+        if not isinstance(name, str):
+            raise AppError("name: expected a fiducial name (nasion, lpa, rpa)")
+        app.digitize_fiducial(name)
+    elif action == "scalp":
+        app.collect_scalp_point()
+    elif action == "compute":
+        await app.compute_registration()
+    elif action == "accept":
+        app.accept_registration()
+    elif action == "clear":
+        app.clear_points()
+    else:
+        raise NotFoundError(f"unknown registration action {action!r}")
+    return web.json_response(app.registration.to_json())
+
+
+async def session_export(request: web.Request) -> web.Response:
+    app = request.app[APP_KEY]
+    return web.json_response(
+        {
+            "rig_cameras": app.rig.camera_names,
+            "registration": app.registration.to_json()
+            | {"T_head_mri": app.navigator.T_head_mri.tolist()},
+            "targets": app.targets_json(),
+            "pulses": [p.to_json() for p in app.pulses],
+        }
+    )
+
+
+async def session_file(request: web.Request) -> web.Response:
+    """targets.csv/json, pulses.csv/json: the Brainsight/Localite-like exports, written
+    on a worker from a copy of the state (thousands of pulses take a while)."""
+    app = request.app[APP_KEY]
+    name = request.match_info["name"]
+    if name not in EXPORTS:
+        raise NotFoundError(f"unknown export {name!r} ({', '.join(EXPORTS)})")
+    st = app.session.state
+    copy = dataclasses.replace(st, targets=dict(st.targets), pulses=list(st.pulses))
+    loop = asyncio.get_running_loop()
+    body = await loop.run_in_executor(app.request_pool, EXPORTS[name], copy)
+    kind = "text/csv" if name.endswith(".csv") else "application/json"
+    disposition = f'attachment; filename="{name}"'
+    return web.Response(text=body, content_type=kind, headers={"Content-Disposition": disposition})
+
+
+EXPORTS: dict[str, Callable[[Any], str]] = {
+    "targets.csv": lambda st: session_io.targets_csv(st.targets, st.active_id),
+    "targets.json": lambda st: json.dumps(session_io.targets_json(st.targets, st.active_id)),
+    "pulses.csv": session_io.pulses_csv,
+    "pulses.json": lambda st: json.dumps(session_io.pulses_json(st)),
+}
+
+
+async def recording(request: web.Request) -> web.Response:
+    """Start or stop recording the live frames (a folder ``navapp track`` reads)."""
+    app = request.app[APP_KEY]
+    action = request.match_info.get("action")
+    if request.method == "GET":
+        return web.json_response(app.recording_json())
+    data = await read_json(request)
+    if action == "start":
+        name = data.get("name")
+        if name is not None and not isinstance(name, str):
+            raise AppError("name: expected a string")
+        return web.json_response(app.start_recording(name), status=201)
+    if action == "stop":
+        return web.json_response(app.stop_recording())
+    raise NotFoundError(f"unknown recording action {action!r} (start, stop)")
