@@ -25,7 +25,7 @@ sys.path[:0] = [str(ROOT), str(ROOT / "tests")]  # this checkout's navapp, tests
 from browser import chromium  # noqa: E402
 
 from navapp.server.launch import demo_app  # noqa: E402
-from navapp.server.service.app import AppThread  # noqa: E402
+from navapp.server.service.loop_thread import AppThread  # noqa: E402
 from navapp.server.web.server import Server  # noqa: E402
 
 

@@ -22,7 +22,7 @@ import websockets
 
 from navapp.geometry import quat_wxyz_from_R
 from navapp.server.launch import demo_app
-from navapp.server.service.app import AppThread, wait_until
+from navapp.server.service.loop_thread import AppThread, wait_until
 from navapp.server.web.server import Server
 
 

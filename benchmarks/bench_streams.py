@@ -25,7 +25,7 @@ import numpy as np
 import pyigtl
 
 from navapp.server.launch import demo_app
-from navapp.server.service.app import AppThread, wait_until
+from navapp.server.service.loop_thread import AppThread, wait_until
 from navapp.server.web.server import Server
 from navapp.streams import StreamHub, igtl, unity
 

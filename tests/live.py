@@ -7,7 +7,7 @@ from contextlib import contextmanager
 from typing import Any
 
 from navapp.server.launch import demo_app
-from navapp.server.service.app import AppThread, wait_until
+from navapp.server.service.loop_thread import AppThread, wait_until
 from navapp.server.web.server import Server
 
 

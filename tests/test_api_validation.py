@@ -17,7 +17,8 @@ import simplejpeg
 from apiclient import send
 from live import demo_server
 
-from navapp.server.service.app import LoopLag, wait_until
+from navapp.server.service.latency import LoopLag
+from navapp.server.service.loop_thread import wait_until
 from navapp.server.web.request import MAX_JSON_BYTES
 from navapp.server.web.server import Server
 from navapp.session import csv_text_cell, csv_text_value, read_targets_csv

@@ -24,7 +24,7 @@ import pytest
 import viser
 
 from navapp.server.launch import demo_app
-from navapp.server.service.app import AppThread, wait_until
+from navapp.server.service.loop_thread import AppThread, wait_until
 from navapp.server.web.guard import DoorPolicy, split_host
 from navapp.server.web.server import Server
 from navapp.streams import StreamHub

@@ -22,7 +22,7 @@ import simplejpeg
 from apiclient import JSON, Answer, send
 from live import demo_server
 
-from navapp.server.service.app import wait_until
+from navapp.server.service.loop_thread import wait_until
 from navapp.server.web.server import Server
 
 SEED = 20250110

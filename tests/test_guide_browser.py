@@ -14,7 +14,7 @@ import pytest
 from browser import CHROMIUM, chromium
 
 from navapp.server.launch import demo_app
-from navapp.server.service.app import AppThread, wait_until
+from navapp.server.service.loop_thread import AppThread, wait_until
 from navapp.server.web.server import Server
 
 pytestmark = [

@@ -23,7 +23,8 @@ from live import demo_server
 
 from navapp.geometry import inv_T, look_at_T_world_cam, project_points, quat_wxyz_from_R
 from navapp.server.scene.ar import three_js_pixel, virtual_camera
-from navapp.server.service.app import AppError, AppThread, wait_until
+from navapp.server.service.errors import AppError
+from navapp.server.service.loop_thread import AppThread, wait_until
 from navapp.server.service.mailbox import Broadcast, Mailbox
 from navapp.server.web.server import Server, build_web_app
 

@@ -16,7 +16,7 @@ from browser import CHROMIUM, chromium
 from navapp.geometry import look_at_T_world_cam
 from navapp.server.launch import demo_app
 from navapp.server.scene.ar import viser_camera_pose
-from navapp.server.service.app import AppThread, wait_until
+from navapp.server.service.loop_thread import AppThread, wait_until
 from navapp.server.viser_private import client_camera
 from navapp.server.web.server import Server
 

@@ -1,4 +1,4 @@
-"""Calibration as steps of the running app (``server/calibrate.py``).
+"""Calibration as steps of the running app (``server/service/calibrate.py``).
 
 Intrinsics: a webcam (an MJPG video of a rendered board with known K and distortion
 standing in for the device) feeds the live capture; the calibration recovers K, is
@@ -24,7 +24,9 @@ from navapp.cameras.webcam import WebcamSource, WebcamSpec
 from navapp.config import rig_from_dict
 from navapp.geometry import inv_T, make_T, rotation_angle_rad, so3_exp
 from navapp.server.launch import demo_app
-from navapp.server.service.app import AppError, AppThread, NavApp, wait_until
+from navapp.server.service.app import NavApp
+from navapp.server.service.errors import AppError
+from navapp.server.service.loop_thread import AppThread, wait_until
 from navapp.server.web.server import Server
 from tests.conftest import RIG_DICT
 from tests.test_intrinsics import CHESS, K_TRUE, ChessboardCamera, H, W

@@ -28,7 +28,7 @@ from navapp.cameras.recording import Recording
 from navapp.geometry import inv_T, project_points
 from navapp.offline import track_to_file
 from navapp.server.launch import demo_app
-from navapp.server.service.app import AppThread, wait_until
+from navapp.server.service.loop_thread import AppThread, wait_until
 from navapp.server.web.server import Server
 from navapp.sim import SimScene
 from navapp.sim.presets import CameraSpec, Events, get_params

@@ -417,7 +417,7 @@ def test_session_folder_keeps_the_rig_and_warns_when_it_changes(tmp_path: Path) 
 
 def test_digitized_points_survive_a_restart_before_acceptance(tmp_path: Path) -> None:
     from navapp.server.launch import demo_app
-    from navapp.server.service.app import AppThread, wait_until
+    from navapp.server.service.loop_thread import AppThread, wait_until
 
     folder = tmp_path / "session"
 

@@ -28,7 +28,7 @@ import trimesh
 
 from navapp.geometry import make_T, so3_exp
 from navapp.server.launch import demo_app
-from navapp.server.service.app import AppThread, wait_until
+from navapp.server.service.loop_thread import AppThread, wait_until
 from navapp.server.web.server import Server
 from navapp.streams import Limits, StreamHub, igtl, unity
 from navapp.streams.export import write_slicer_obj

@@ -7,7 +7,7 @@ import pytest
 from browser import CHROMIUM, chromium
 from live import demo_server
 
-from navapp.server.service.app import wait_until
+from navapp.server.service.loop_thread import wait_until
 
 pytestmark = [
     pytest.mark.slow,

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 
 from navapp.cameras.frames import now_s
 from navapp.netaddr import is_loopback
-from navapp.server.service.app import AppError
+from navapp.server.service.errors import AppError
 from navapp.streams import igtl, unity
 from navapp.streams.fanout import Client, Limits
 from navapp.streams.igtl import IgtlServer

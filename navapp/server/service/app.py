@@ -17,7 +17,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import tempfile
-import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
@@ -38,6 +37,7 @@ from navapp.memory import release_periodically
 from navapp.server.live import LiveNavigator, NavState, mri_ray
 from navapp.server.service.calibrate import CalibrationSteps
 from navapp.server.service.errors import AppError, NotFoundError
+from navapp.server.service.latency import LatencyLog, LoopLag
 from navapp.server.service.mailbox import Broadcast, Mailbox
 from navapp.session import (
     PendingTarget,
@@ -105,69 +105,6 @@ class RegistrationFlow:
         }
 
 
-class LatencyLog:
-    """Capture-to-stage latencies (ms) of the recent frames, for status and benchmarks."""
-
-    def __init__(self, n: int = 2000) -> None:
-        self.samples: dict[str, deque[float]] = {}
-        self._n = n
-
-    def add(self, stage: str, ms: float) -> None:
-        self.samples.setdefault(stage, deque(maxlen=self._n)).append(ms)
-
-    def summary(self) -> dict[str, dict[str, float]]:
-        out = {}
-        for k, v in self.samples.items():
-            a = np.asarray(v)
-            if len(a):
-                out[k] = {
-                    "n": len(a),
-                    "median_ms": float(np.median(a)),
-                    "p95_ms": float(np.percentile(a, 95)),
-                }
-        return out
-
-
-class LoopLag:
-    """How late the app's loop wakes a sleeper (ms), over the last minute: blocking work
-    on the loop stalls tracking, the streams and every request, and shows here first.
-
-    A wake-up ``L`` late stands for every tick missed meanwhile (``L``, ``L - every``, ...),
-    so the figures weigh a stall by how long it lasted, as a client polling would see it."""
-
-    def __init__(self, every_s: float = 0.1, window_s: float = 60.0) -> None:
-        self.every_s = every_s
-        self.window_s = window_s
-        self.samples: deque[tuple[float, float]] = deque(maxlen=round(window_s / every_s))
-
-    def woke(self, now_s: float, late_s: float) -> None:
-        """A tick due ``late_s`` ago ran at ``now_s`` (monotonic seconds)."""
-        late_s = max(0.0, late_s)
-        missed = min(int(late_s / self.every_s), self.samples.maxlen or 0)
-        for k in range(missed, -1, -1):
-            self.samples.append((now_s, 1000.0 * (late_s - k * self.every_s)))
-
-    async def run(self) -> None:
-        while True:
-            due = time.monotonic() + self.every_s
-            await asyncio.sleep(self.every_s)
-            now = time.monotonic()
-            self.woke(now, now - due)
-
-    def summary(self, now_s: float | None = None) -> dict:
-        now_s = time.monotonic() if now_s is None else now_s
-        ms = [m for t, m in self.samples if now_s - t <= self.window_s]
-        if not ms:
-            return {"median": None, "p95": None, "max": None, "n": 0}
-        a = np.asarray(ms)
-        return {
-            "median": round(float(np.median(a)), 2),
-            "p95": round(float(np.percentile(a, 95)), 2),
-            "max": round(float(a.max()), 2),
-            "n": len(a),
-        }
-
-
 class NavApp:
     """The navigation process: source, tracking, targets, registration, pulses, publishing."""
 
@@ -219,7 +156,7 @@ class NavApp:
         self._tasks: list[asyncio.Task] = []
         self.recorder: LiveRecorder | None = None
         self.last_recording: dict | None = None
-        self.devices: Any = None  # the browser cameras (server/devices.py), set by the server
+        self.devices: Any = None  # the browser cameras (devices.py), set by the front door
         self.calibration = CalibrationSteps(self)
 
     def _calibrated_rig(self) -> Rig | None:
@@ -802,69 +739,3 @@ def checked_text(text: str, field: str, max_chars: int = MAX_NAME_CHARS) -> str:
     if problem:
         raise AppError(problem)
     return text
-
-
-class AppThread:
-    """The app's event loop in a background thread, for tests and benchmarks."""
-
-    def __init__(self, main: Callable[[], Any]) -> None:
-        self._main = main
-        self.loop = asyncio.new_event_loop()
-        self._stop: asyncio.Event | None = None
-        self.value: Any = None
-        self._ready = threading.Event()
-        self._error: BaseException | None = None
-        self.thread = threading.Thread(target=self._run, daemon=True, name="navapp-loop")
-
-    def _run(self) -> None:
-        asyncio.set_event_loop(self.loop)
-
-        async def body() -> None:
-            self._stop = asyncio.Event()
-            try:
-                self.value = await self._main()
-            except BaseException as e:
-                self._error = e
-                self._ready.set()
-                raise
-            self._ready.set()
-            await self._stop.wait()
-            closer = getattr(self.value, "close", None)
-            if closer is not None:
-                await closer()
-
-        with contextlib.suppress(BaseException):
-            self.loop.run_until_complete(body())
-
-    def start(self, timeout_s: float = 30.0) -> Any:
-        self.thread.start()
-        self._ready.wait(timeout_s)
-        if self._error is not None:
-            raise self._error
-        return self.value
-
-    def call(self, fn: Callable, *args: Any, timeout_s: float = 10.0) -> Any:
-        """Run ``fn(*args)`` on the app loop (awaiting it if it is a coroutine function)."""
-
-        async def run() -> Any:
-            out = fn(*args)
-            if asyncio.iscoroutine(out):
-                out = await out
-            return out
-
-        return asyncio.run_coroutine_threadsafe(run(), self.loop).result(timeout_s)
-
-    def stop(self, timeout_s: float = 10.0) -> None:
-        if self._stop is not None:
-            self.loop.call_soon_threadsafe(self._stop.set)
-        self.thread.join(timeout_s)
-
-
-def wait_until(pred: Callable[[], bool], timeout_s: float = 20.0, every_s: float = 0.05) -> bool:
-    """Poll ``pred`` until it holds (tests); False on timeout."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(every_s)
-    return pred()
