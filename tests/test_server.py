@@ -293,7 +293,7 @@ def test_token_is_required_off_loopback(service) -> None:
         await runner.setup()
         site = web.TCPSite(runner, "127.0.0.1", 0)
         await site.start()
-        policy.port = site._server.sockets[0].getsockname()[1]
+        policy.port = runner.addresses[0][1]
         return runner, policy.port
 
     runner, port = th.call(start)
