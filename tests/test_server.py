@@ -22,10 +22,11 @@ import websockets
 from live import demo_server
 
 from navapp.geometry import inv_T, look_at_T_world_cam, project_points, quat_wxyz_from_R
-from navapp.server.app import AppError, AppThread, wait_until
-from navapp.server.ar import three_js_pixel, virtual_camera
-from navapp.server.mailbox import Broadcast, Mailbox
-from navapp.server.web import Server, build_web_app
+from navapp.server.scene.ar import three_js_pixel, virtual_camera
+from navapp.server.service.errors import AppError
+from navapp.server.service.loop_thread import AppThread, wait_until
+from navapp.server.service.mailbox import Broadcast, Mailbox
+from navapp.server.web.server import Server, build_web_app
 
 
 def test_mailbox_keeps_only_the_latest() -> None:
@@ -196,7 +197,7 @@ def test_click_on_screen_marks_target_on_cortex_under_pixel(service) -> None:
         yy, xx = np.mgrid[: cam.height, : cam.width]
         g = np.exp(-((xx - uv_img[0]) ** 2 + (yy - uv_img[1]) ** 2) / (2 * 2.0**2))
         blob[..., 1] = np.round(255 * g)
-        warped = scene.warper.warp(cam, blob, v)[..., 1].astype(float)
+        warped = scene.ar.warper.warp(cam, blob, v)[..., 1].astype(float)
         ys, xs = np.mgrid[: v.height, : v.width]
         centroid = np.array([(warped * xs).sum(), (warped * ys).sum()]) / warped.sum()
         rendered = three_js_pixel(sent["fov_rad"], v.width, v.height, cam.T_world_cam, p_world)
@@ -283,16 +284,16 @@ def test_token_is_required_off_loopback(service) -> None:
     th, server = service
     from aiohttp import web
 
-    from navapp.server.guard import DoorPolicy
+    from navapp.server.web.guard import DoorPolicy
 
     policy = DoorPolicy("127.0.0.1", 0, token="s3cret")
 
     async def start() -> tuple[web.AppRunner, int]:
-        runner = web.AppRunner(build_web_app(server.app, server.scene, policy))
+        runner = web.AppRunner(build_web_app(server.app, server.scene, server.sealed, policy))
         await runner.setup()
         site = web.TCPSite(runner, "127.0.0.1", 0)
         await site.start()
-        policy.port = site._server.sockets[0].getsockname()[1]
+        policy.port = runner.addresses[0][1]
         return runner, policy.port
 
     runner, port = th.call(start)
@@ -385,7 +386,7 @@ def test_reload_or_reconnect_restores_the_view(service) -> None:
         assert view.sent["ar"]["camera"] == "cam1" and view.dropdown.value == "AR cam1"
         assert scene.views[cid_b].mode == "3D" and "ar" not in scene.views[cid_b].sent
         th.call(scene.set_view, cid_a2, "3D")
-        assert scene.saved_views["tabA"] == "3D"
+        assert scene.clients.saved_views["tabA"] == "3D"
     finally:
         a2.thread.stop()
         b.thread.stop()
