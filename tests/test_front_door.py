@@ -306,6 +306,8 @@ def test_demo_on_all_interfaces_exposes_only_the_door_and_authenticated_streams(
 
         c = LineClient(unity)
         try:
+            # The demo renders its clip before the first frame (a minute on a busy machine).
+            assert wait_until(lambda: tracked() > 0, 240, 0.5)
             n = tracked()
             assert wait_until(lambda: tracked() >= n + 30, 60, 0.2)
             assert c.types() == ["hello"], c.types()
