@@ -6,7 +6,7 @@ a crash or a full disk leaves either the old file or the new one, never a half. 
 file over its own input (``calibrate coil-centre --rig rig.json --out rig.json``) is safe:
 the input is untouched until the new content is complete.
 
-Errors are ``WriteError``, an ``OSError`` whose message names the file:
+Errors are ``WriteError``, an ``OSError`` and a ``UserError`` whose message names the file:
 ``rig.json: cannot write (No such file or directory)``.
 """
 
@@ -20,8 +20,10 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
+from navapp.errors import UserError
 
-class WriteError(OSError):
+
+class WriteError(OSError, UserError):
     """A file that could not be written; ``str`` is ``<file>: cannot write (<reason>)``."""
 
     def __str__(self) -> str:

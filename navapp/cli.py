@@ -1,8 +1,8 @@
 """`navapp demo | run | simulate | track | register | calibrate | print-tags | bench ...`.
 
-Errors a user can fix (a bad rig.json, a missing folder, an output that cannot be
-written) print one line naming the file and field, and exit with status 2; no traceback.
-``main`` is the one place that catches them, for every command.
+Errors a user can fix (``navapp.errors.UserError``: a bad rig.json, a missing folder, an
+output that cannot be written) print one line naming the file and field, and exit with
+status 2; no traceback. ``main`` is the one place that catches them, for every command.
 """
 
 from __future__ import annotations
@@ -17,33 +17,8 @@ import tempfile
 from pathlib import Path
 
 from navapp import atomicio
-from navapp.anatomy.digitize import SessionError as DigitizationLogError
-from navapp.anatomy.errors import AnatomyError
-from navapp.calibration.boards import BoardError
-from navapp.calibration.extrinsics import ExtrinsicsError
-from navapp.calibration.intrinsics import CalibrationError
-from navapp.calibration.pivot import PivotError
-from navapp.cameras.recording import FrameError, RecordingError
-from navapp.config import RigError
-from navapp.navigation import RegistrationFileError
-from navapp.printkit import PrintError
-from navapp.session import SessionError
+from navapp.errors import UserError
 
-# The errors a user can fix; their message names the file (and field) at fault.
-USER_ERRORS = (
-    AnatomyError,
-    BoardError,
-    CalibrationError,
-    DigitizationLogError,
-    ExtrinsicsError,
-    FrameError,
-    PivotError,
-    PrintError,
-    RecordingError,
-    RegistrationFileError,
-    RigError,
-    SessionError,
-)
 PRESETS = ("paper", "static", "hard", "noextrinsics", "registration", "coilpivot", "coilhandle")
 
 
@@ -266,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except USER_ERRORS as e:
+    except UserError as e:  # a WriteError too: it names its file
         print(f"error: {e}", file=sys.stderr)
         return 2
     except OSError as e:  # a file or folder that cannot be read or written, a port in use
@@ -277,8 +252,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def os_error_line(e: OSError) -> str:
-    """``<file>: <reason>`` (a WriteError already reads so), or the error's own text."""
-    if isinstance(e, atomicio.WriteError) or e.filename is None:
+    """``<file>: <reason>``, or the error's own text when it names no file."""
+    if e.filename is None:
         return str(e)
     return f"{e.filename}: {e.strerror or e}"
 

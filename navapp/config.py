@@ -16,13 +16,14 @@ from typing import Any
 import numpy as np
 
 from navapp import atomicio
+from navapp.errors import UserError
 from navapp.jsonio import read_json
 
 SUPPORTED_FAMILIES = ("tag36h11",)
 DIST_LENGTHS = (0, 4, 5, 8, 12, 14)
 
 
-class RigError(ValueError):
+class RigError(UserError):
     """A rig description that cannot be used; the message names file and field."""
 
 

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from navapp.anatomy import Anatomy
+from navapp.errors import UserError
 from navapp.geometry import as_list
 from navapp.jsonio import read_json
 from navapp.targeting import StimulationPoint, StimulationUncertainty, stimulation_uncertainty
@@ -21,7 +22,7 @@ from navapp.tracking.filter import StillnessFilter
 from navapp.tracking.tracker import FrameResult
 
 
-class RegistrationFileError(ValueError):
+class RegistrationFileError(UserError):
     """A registration file that cannot be used; the message names the file and field."""
 
 

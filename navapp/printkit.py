@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from navapp import atomicio
+from navapp.errors import UserError
 
 INCH_M = 0.0254
 PT_M = INCH_M / 72.0  # one PDF point
@@ -38,7 +39,7 @@ SCALE_BAR_M = 0.1
 HELVETICA_CAP = 0.72  # cap height of Helvetica per unit of font size
 
 
-class PrintError(ValueError):
+class PrintError(UserError):
     """A sheet that cannot be made as asked (bad ids, does not fit the page, too coarse)."""
 
 

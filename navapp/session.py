@@ -66,6 +66,7 @@ from typing import Any
 import numpy as np
 
 from navapp import atomicio
+from navapp.errors import UserError
 from navapp.geometry import quat_wxyz_from_R, transform_points
 from navapp.targeting import (
     OnTargetThresholds,
@@ -107,7 +108,7 @@ RIG = "rig.json"
 CALIBRATIONS = "calibrations"
 
 
-class SessionError(ValueError):
+class SessionError(UserError):
     """A session folder or file that cannot be used; the message names the file."""
 
 

@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 
 from navapp.anatomy.errors import AnatomyError
+from navapp.errors import UserError
 from navapp.geometry import as_list, make_T, skew, transform_points
 
 if TYPE_CHECKING:
@@ -554,7 +555,7 @@ def guidance_errors(
     )
 
 
-class ThresholdsError(ValueError):
+class ThresholdsError(UserError):
     """On-target thresholds that cannot be used; one line naming the field."""
 
 

@@ -41,6 +41,7 @@ from navapp.anatomy.registration import (
     register_fiducials,
 )
 from navapp.calibration.pivot import PivotError, pivot_calibration
+from navapp.errors import UserError
 from navapp.geometry import as_list, inv_T, transform_points
 from navapp.jsonio import read_json
 
@@ -53,7 +54,7 @@ MAX_SCALP_POINTS = 300  # ICP cost grows with the points; more than this adds no
 PoseTable = Mapping[int, Mapping[str, np.ndarray | None]]
 
 
-class SessionError(ValueError):
+class SessionError(UserError):
     """A step log that cannot be used; the message names the file and the field."""
 
 

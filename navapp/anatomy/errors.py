@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from navapp.errors import UserError
 
-class AnatomyError(ValueError):
+
+class AnatomyError(UserError):
     """A mesh or landmark file that cannot be used (missing, empty, not a mesh, not closed)."""
 
 

@@ -21,6 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from navapp.errors import UserError
 from navapp.printkit import (
     DEFAULT_DPI,
     CellBlock,
@@ -37,7 +38,7 @@ BOARD_KINDS = ("chessboard", "charuco")
 HEADER_M = 16e-3  # room above the board for its description and the scale bar
 
 
-class BoardError(ValueError):
+class BoardError(UserError):
     """A board description that cannot be used; the message names the option."""
 
 

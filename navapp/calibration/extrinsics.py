@@ -40,6 +40,7 @@ from scipy.sparse import coo_matrix
 
 from navapp.cameras.recording import FrameError, FrameInfo, Recording
 from navapp.config import CameraModel, Rig, TagSpec
+from navapp.errors import UserError
 from navapp.geometry import (
     T_to_rvec_tvec,
     average_rotations,
@@ -72,7 +73,7 @@ FEW_VIEWS = 20  # tag views below which a camera's pose is reported as poorly co
 _LM_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 1e-10)
 
 
-class ExtrinsicsError(ValueError):
+class ExtrinsicsError(UserError):
     """Camera poses that cannot be estimated; the one-line message names the camera."""
 
 

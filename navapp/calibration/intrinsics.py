@@ -41,6 +41,7 @@ import numpy as np
 from navapp import atomicio
 from navapp.calibration.boards import BoardSpec, aruco_dictionary
 from navapp.config import DIST_LENGTHS, CameraModel
+from navapp.errors import UserError
 
 DEFAULT_FLAGS = cv2.CALIB_FIX_ASPECT_RATIO
 DEFAULT_MAX_VIEWS = 40
@@ -78,7 +79,7 @@ FrameSource = Callable[[Collection[str] | None], Iterable[tuple[str, Image]]]
 those named in ``wanted`` (calibration reads the chosen frames a second time)."""
 
 
-class CalibrationError(ValueError):
+class CalibrationError(UserError):
     """Calibration input or file that cannot be used; one line naming the file."""
 
 

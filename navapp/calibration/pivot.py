@@ -16,10 +16,11 @@ from typing import NamedTuple
 
 import numpy as np
 
+from navapp.errors import UserError
 from navapp.geometry import average_rotations, so3_log, transform_points
 
 
-class PivotError(ValueError):
+class PivotError(UserError):
     """Pivot poses that cannot determine the tip (too few, too little rotation)."""
 
 

@@ -30,6 +30,7 @@ import simplejpeg
 from navapp.calibration.intrinsics import CameraIntrinsics, load_intrinsics
 from navapp.cameras.frames import CameraFrame, now_s
 from navapp.config import CameraModel
+from navapp.errors import UserError
 
 DEFAULT_HFOV_DEG = 65.0
 MAX_SIDE_PX = 4096
@@ -37,7 +38,7 @@ MAX_DEVICES = 8
 NAME_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
 
 
-class UploadError(ValueError):
+class UploadError(UserError):
     """A device or frame the server refuses; the message says what was expected."""
 
 

@@ -17,15 +17,16 @@ import numpy as np
 import simplejpeg
 
 from navapp.config import Rig, load_rig, save_rig
+from navapp.errors import UserError
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png")
 
 
-class RecordingError(ValueError):
+class RecordingError(UserError):
     """A recording folder that cannot be read at all; the message names the file."""
 
 
-class FrameError(ValueError):
+class FrameError(UserError):
     """One image that cannot be used; the rest of the recording still can."""
 
 

@@ -17,8 +17,8 @@ from collections import deque
 from typing import TYPE_CHECKING
 
 from navapp.cameras.frames import now_s
+from navapp.errors import UserError
 from navapp.netaddr import is_loopback
-from navapp.server.service.errors import AppError
 from navapp.streams import igtl, unity
 from navapp.streams.fanout import Client, Limits
 from navapp.streams.igtl import IgtlServer
@@ -258,7 +258,7 @@ class StreamHub:
             else:
                 self.app.log_pulse(cmd.label)
                 detail = f"pulse {len(self.app.pulses)}"
-        except AppError as e:
+        except UserError as e:
             return fail(str(e))
         return [unity.encode(unity.ack(cmd.name, cmd.ref, detail))]
 

@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from navapp import __version__
+from navapp.errors import UserError
 from navapp.geometry import R_from_quat_wxyz, quat_wxyz_from_R
 
 if TYPE_CHECKING:
@@ -502,7 +503,7 @@ def mesh_file(name: str, vertices_mri: np.ndarray, faces: np.ndarray) -> MeshFil
 
 
 # ---- commands ---------------------------------------------------------------------------
-class CommandError(ValueError):
+class CommandError(UserError):
     """A client line that is not a valid command; the message says what was expected."""
 
     def __init__(self, message: str, command: str = "", ref: str = "") -> None:

@@ -8,7 +8,8 @@ from typing import Any
 
 from aiohttp import web
 
-from navapp.server.service.errors import AppError, NotFoundError
+from navapp.errors import UserError
+from navapp.server.service.errors import NotFoundError
 from navapp.server.web.request import APP_KEY, json_error
 
 
@@ -18,7 +19,7 @@ async def errors_middleware(request: web.Request, handler: Any) -> web.StreamRes
         return await handler(request)
     except NotFoundError as e:
         return json_error(404, str(e))
-    except AppError as e:
+    except UserError as e:  # AppError, and any file or field the request got wrong
         return json_error(400, str(e))
     except web.HTTPException:
         raise
