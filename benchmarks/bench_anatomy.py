@@ -23,6 +23,7 @@ from navapp.targeting import (
     OnTargetMonitor,
     coil_pose_for_target,
     guidance_errors,
+    stimulation_point,
     stimulation_uncertainty,
     target_from_label,
 )
@@ -81,15 +82,15 @@ def bench_query(anatomy: Anatomy, repeats: int) -> None:
         f"{len(anatomy.cortex.faces)} cortex faces)"
     )
     poses = jittered_poses(anatomy, repeats, 1)
-    hits = sum(anatomy.stimulation_point(T).hit for T in poses[:500])
+    hits = sum(stimulation_point(anatomy, T).hit for T in poses[:500])
     report(
         "stimulation_point, T_head_mri=None",
-        timeit(lambda i: anatomy.stimulation_point(poses[i]), repeats),
+        timeit(lambda i: stimulation_point(anatomy, poses[i]), repeats),
     )
     eye = np.eye(4)
     report(
         "stimulation_point, T_head_mri=eye(4)",
-        timeit(lambda i: anatomy.stimulation_point(poses[i], eye), repeats),
+        timeit(lambda i: stimulation_point(anatomy, poses[i], eye), repeats),
     )
     T_hm = make_T(so3_exp([0.1, 0.2, 0.3]) * 1.05, [0.01, 0.02, 0.03])
     moved = [T_hm @ T for T in poses]
@@ -97,16 +98,16 @@ def bench_query(anatomy: Anatomy, repeats: int) -> None:
         T[:3, :3] /= 1.05
     report(
         "stimulation_point, scaled T_head_mri",
-        timeit(lambda i: anatomy.stimulation_point(moved[i], T_hm), repeats),
+        timeit(lambda i: stimulation_point(anatomy, moved[i], T_hm), repeats),
     )
     away = [T @ make_T(so3_exp([np.pi, 0, 0]), np.zeros(3)) for T in poses]
     report(
         "stimulation_point, axis misses (fallback)",
-        timeit(lambda i: anatomy.stimulation_point(away[i]), repeats // 5),
+        timeit(lambda i: stimulation_point(anatomy, away[i]), repeats // 5),
     )
     print(f"  ({hits} of 500 jittered poses hit the cortex along the axis)")
     target = target_from_label(anatomy, "C3")
-    stims = [anatomy.stimulation_point(T) for T in poses[:1000]]
+    stims = [stimulation_point(anatomy, T) for T in poses[:1000]]
     cov = np.diag([np.radians(0.3) ** 2] * 3 + [0.3e-3**2] * 3)
     report(
         "stimulation_uncertainty",
@@ -125,7 +126,7 @@ def bench_query(anatomy: Anatomy, repeats: int) -> None:
     slow = Anatomy(anatomy.surfaces, anatomy.scalp.copy(), use_embree=False)
     report(
         "stimulation_point, numpy fallback backend",
-        timeit(lambda i: slow.stimulation_point(poses[i]), 30),
+        timeit(lambda i: stimulation_point(slow, poses[i]), 30),
         "ms",
     )
 

@@ -30,6 +30,7 @@ from navapp.anatomy import Anatomy
 from navapp.cli import main
 from navapp.geometry import transform_points
 from navapp.sim import SimScene, simulate
+from navapp.targeting import stimulation_point
 
 
 def pct(x: np.ndarray) -> str:
@@ -99,14 +100,14 @@ def run(workdir: Path, coil_frames: int, seed: int, image_scale: float) -> None:
         if d["stim_point_head"] is None:
             continue
         T_hc = np.array(d["T_head_coil"])
-        p_true = anatomy.stimulation_point(truth[f], T_true).point_head
+        p_true = stimulation_point(anatomy, truth[f], T_true).point_head
         p_est = np.array(d["stim_point_head"])
         err.append(np.linalg.norm(p_est - p_true))
         err_track.append(
-            np.linalg.norm(anatomy.stimulation_point(T_hc, T_true).point_head - p_true)
+            np.linalg.norm(stimulation_point(anatomy, T_hc, T_true).point_head - p_true)
         )
         err_reg.append(
-            np.linalg.norm(anatomy.stimulation_point(truth[f], T_est).point_head - p_true)
+            np.linalg.norm(stimulation_point(anatomy, truth[f], T_est).point_head - p_true)
         )
     err, err_track, err_reg = (np.array(e) * 1000 for e in (err, err_track, err_reg))
 

@@ -17,7 +17,12 @@ from navapp.anatomy import Anatomy
 from navapp.errors import UserError
 from navapp.geometry import as_list
 from navapp.jsonio import read_json
-from navapp.targeting import StimulationPoint, StimulationUncertainty, stimulation_uncertainty
+from navapp.targeting import (
+    StimulationPoint,
+    StimulationUncertainty,
+    stimulation_point,
+    stimulation_uncertainty,
+)
 from navapp.tracking.filter import StillnessFilter
 from navapp.tracking.tracker import FrameResult
 
@@ -86,7 +91,7 @@ class Navigator:
             return NavFrame(None, None, 0, None, None)
         stim = unc = None
         if self.anatomy is not None:
-            stim = self.anatomy.stimulation_point(T, self.T_head_mri)
+            stim = stimulation_point(self.anatomy, T, self.T_head_mri)
             if stim is not None and cov is not None:
                 unc = stimulation_uncertainty(stim, T, cov)
         return NavFrame(T, cov, n, stim, unc)

@@ -13,7 +13,7 @@ import trimesh
 from navapp.anatomy import TEMPLATE_DIR, Anatomy, AnatomyError, SurfaceIndex, load_mesh
 from navapp.anatomy.meshio import load_landmarks
 from navapp.geometry import make_T, so3_exp, transform_points
-from navapp.targeting import coil_pose
+from navapp.targeting import coil_pose, stimulation_point
 
 TEN_TWENTY = [
     "Fp1",
@@ -154,7 +154,7 @@ def test_load_subject_formats(tmp_path: Path, template: Anatomy, fmt: str) -> No
     T = coil_pose(
         template.eeg_position_mri("C3") * 1.3, -template.eeg_position_mri("C3"), [0, -1, 0]
     )
-    a, b = template.stimulation_point(T), subject.stimulation_point(T)
+    a, b = stimulation_point(template, T), stimulation_point(subject, T)
     assert np.allclose(a.point_head, b.point_head, atol=1e-6)
 
 
@@ -233,7 +233,7 @@ def test_stimulation_point_without_embree_matches(template: Anatomy) -> None:
     assert slow.ray_backend == "numpy"
     for label, gap in [("C3", 0.01), ("Fz", -0.002), ("O1", 0.0)]:
         T, _ = _coil_over(template, label, gap)
-        a, b = template.stimulation_point(T), slow.stimulation_point(T)
+        a, b = stimulation_point(template, T), stimulation_point(slow, T)
         assert a.hit and b.hit and a.surface == b.surface
         assert np.allclose(a.point_head, b.point_head, atol=1e-6)
         assert a.coil_to_scalp_m == pytest.approx(b.coil_to_scalp_m, abs=1e-6)
@@ -272,7 +272,7 @@ def _coil_over(template: Anatomy, label: str, gap: float) -> tuple[np.ndarray, n
 
 def test_stimulation_point_hit_gap_and_depth(template: Anatomy) -> None:
     T, skin = _coil_over(template, "C3", 0.010)
-    stim = template.stimulation_point(T)
+    stim = stimulation_point(template, T)
     assert stim.hit and stim.surface == "lh"
     assert stim.coil_to_scalp_m == pytest.approx(0.010, abs=2e-4)
     assert np.linalg.norm(stim.scalp_point_head - skin) < 5e-4
@@ -287,10 +287,10 @@ def test_stimulation_point_hit_gap_and_depth(template: Anatomy) -> None:
 
 def test_stimulation_point_coil_inside_scalp_and_on_skin(template: Anatomy) -> None:
     T, _ = _coil_over(template, "F4", -0.003)
-    stim = template.stimulation_point(T)
+    stim = stimulation_point(template, T)
     assert stim.coil_to_scalp_m == pytest.approx(-0.003, abs=2e-4)
     T0, _ = _coil_over(template, "F4", 0.0)
-    stim0 = template.stimulation_point(T0)
+    stim0 = stimulation_point(template, T0)
     assert abs(stim0.coil_to_scalp_m) < 2e-4
     assert stim0.scalp_to_cortex_m == pytest.approx(stim.scalp_to_cortex_m, abs=5e-4)
 
@@ -298,24 +298,24 @@ def test_stimulation_point_coil_inside_scalp_and_on_skin(template: Anatomy) -> N
 def test_stimulation_point_miss_falls_back_to_nearest(template: Anatomy) -> None:
     T, _ = _coil_over(template, "Cz", 0.02)
     T_away = T @ make_T(so3_exp([np.pi, 0, 0]), np.zeros(3))  # axis pointing out of the head
-    stim = template.stimulation_point(T_away)
+    stim = stimulation_point(template, T_away)
     assert not stim.hit
     ref, dist, _ = trimesh.proximity.closest_point(template.cortex, T[:3, 3][None, :])
     assert np.allclose(stim.point_head, ref[0], atol=1e-9)
     assert stim.coil_to_cortex_m == pytest.approx(dist[0])
     assert stim.coil_to_scalp_m > 0.015
-    assert template.stimulation_point(None) is None
+    assert stimulation_point(template, None) is None
 
 
 @pytest.mark.parametrize("scale", [1.0, 1.08])
 def test_stimulation_point_follows_registration(template: Anatomy, scale: float) -> None:
     T_head_mri = make_T(so3_exp([0.3, -0.5, 1.2]) * scale, [0.1, -0.2, 0.05])
     T_mri, _ = _coil_over(template, "P3", 0.005)
-    base = template.stimulation_point(T_mri)
+    base = stimulation_point(template, T_mri)
     # The same coil relative to the brain, seen from the head frame.
     R = T_head_mri[:3, :3] / scale
     T_head = make_T(R @ T_mri[:3, :3], transform_points(T_head_mri, T_mri[:3, 3]))
-    stim = template.stimulation_point(T_head, T_head_mri)
+    stim = stimulation_point(template, T_head, T_head_mri)
     assert stim.hit
     assert np.allclose(stim.point_head, transform_points(T_head_mri, base.point_head), atol=1e-6)
     assert stim.coil_to_scalp_m == pytest.approx(base.coil_to_scalp_m * scale, abs=1e-6)

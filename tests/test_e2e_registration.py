@@ -32,6 +32,7 @@ from navapp.cli import main
 from navapp.geometry import inv_T, make_T, so3_exp, transform_points
 from navapp.sim import SimScene, get_params, simulate
 from navapp.sim.presets import DigitizationSpec, Events
+from navapp.targeting import stimulation_point
 
 COIL_FRAMES = 10
 SHORT = replace(
@@ -197,9 +198,9 @@ def test_register_then_track_against_truth(rec, registered, tracked, anatomy):
     for line in tracked.read_text().splitlines():
         d = json.loads(line)
         if d["frame"] in coil.frames and d["stim_point_head"] is not None:
-            p_true = anatomy.stimulation_point(true_hc[d["frame"]], T_true).point_head
+            p_true = stimulation_point(anatomy, true_hc[d["frame"]], T_true).point_head
             errs.append(np.linalg.norm(np.array(d["stim_point_head"]) - p_true) * 1e3)
-            p_id = anatomy.stimulation_point(np.array(d["T_head_coil"])).point_head
+            p_id = stimulation_point(anatomy, np.array(d["T_head_coil"])).point_head
             unregistered.append(np.linalg.norm(p_id - p_true) * 1e3)
     assert len(errs) >= COIL_FRAMES - 2
     # 24 scalp points from a fast half-size sweep leave ~0.6 mm at the cortex (the

@@ -32,6 +32,7 @@ from navapp.server.service.loop_thread import AppThread, wait_until
 from navapp.server.web.server import Server
 from navapp.sim import SimScene
 from navapp.sim.presets import CameraSpec, Events, get_params
+from navapp.targeting import stimulation_point
 
 SEED = 1
 DEVICES = (
@@ -111,7 +112,7 @@ def test_device_overlay_matches_simulated_truth(service, devices) -> None:
             # Truth: the stimulation point of the true coil pose of the frame the overlay
             # was drawn from (same registration), seen by the true device camera.
             T_head_coil = scene.state(v["state_source_frame"]).T_head_coil
-            stim = app.anatomy.stimulation_point(T_head_coil, app.navigator.T_head_mri)
+            stim = stimulation_point(app.anatomy, T_head_coil, app.navigator.T_head_mri)
             T_world_cam = scene.rig.camera(name).T_world_cam
             T_cam_head = inv_T(T_world_cam) @ scene.state(f).T_world_body["head"]
             uv = project_points(K, dist, T_cam_head, stim.point_head)

@@ -21,6 +21,7 @@ from navapp.targeting import (
     guidance_errors,
     stimulation_event,
     stimulation_jacobian,
+    stimulation_point,
     stimulation_uncertainty,
     target_from_coordinates,
     target_from_cortex_point,
@@ -90,12 +91,12 @@ def test_left_frontal_and_central(template: Anatomy) -> None:
 def test_coil_over_target_stimulates_it(template: Anatomy, label: str) -> None:
     t = target_from_label(template, label)
     T = coil_pose_for_target(t)
-    stim = template.stimulation_point(T)
+    stim = stimulation_point(template, T)
     assert stim.hit and np.linalg.norm(stim.point_head - t.point_mri) < 1e-3
     e = guidance_errors(t, T, stim)
     assert e.distance_mm < 1.0 and e.tilt_deg < 1e-6 and abs(e.handle_deg) < 1e-6
     assert abs(e.gap_mm) < 0.05 and e.coil_offset_mm < 1e-6
-    lifted = template.stimulation_point(coil_pose_for_target(t, gap_m=0.004))
+    lifted = stimulation_point(template, coil_pose_for_target(t, gap_m=0.004))
     assert lifted.coil_to_scalp_m == pytest.approx(0.004, abs=5e-5)
 
 
@@ -104,7 +105,7 @@ def test_targets_follow_the_registration(template: Anatomy, scale: float) -> Non
     T_head_mri = make_T(so3_exp([0.4, -0.2, 2.0]) * scale, [0.3, 0.1, -0.2])
     t = target_from_label(template, "F3")
     T = coil_pose_for_target(t, T_head_mri)
-    stim = template.stimulation_point(T, T_head_mri)
+    stim = stimulation_point(template, T, T_head_mri)
     th = t.in_head(T_head_mri)
     assert np.allclose(th.point_head, transform_points(T_head_mri, t.point_mri))
     assert stim.hit and np.linalg.norm(stim.point_head - th.point_head) < 1e-3
@@ -127,7 +128,7 @@ def test_targets_from_cortex_point_and_coordinates(template: Anatomy) -> None:
     near_motor = np.array([-0.037, -0.021, 0.058])
     t = target_from_cortex_point(template, near_motor, "M1")
     assert np.linalg.norm(t.point_mri - near_motor) < 0.01 and t.source == "cortex"
-    stim = template.stimulation_point(coil_pose_for_target(t))
+    stim = stimulation_point(template, coil_pose_for_target(t))
     assert np.linalg.norm(stim.point_head - t.point_mri) < 1e-3
     # MNI152 (mm) goes through FreeSurfer's MNI305 matrix; MNI305 is the template frame.
     dlpfc152 = np.array([-38.0, 44.0, 26.0])
@@ -158,7 +159,7 @@ def test_guidance_errors_measure_each_deviation(template: Anatomy) -> None:
     T = coil_pose_for_target(t)
 
     def errors(T_: np.ndarray) -> GuidanceErrors:
-        return guidance_errors(t, T_, template.stimulation_point(T_))
+        return guidance_errors(t, T_, stimulation_point(template, T_))
 
     rotated = T @ make_T(so3_exp([0.0, 0.0, np.radians(10.0)]), np.zeros(3))
     e = errors(rotated)
@@ -224,7 +225,7 @@ def _exp(delta: np.ndarray) -> np.ndarray:
 def test_uncertainty_matches_monte_carlo(template: Anatomy, perturbation: str) -> None:
     t = target_from_label(template, "C3")
     T = coil_pose_for_target(t, gap_m=0.005)
-    stim = template.stimulation_point(T)
+    stim = stimulation_point(template, T)
     sd = np.array([np.radians(0.5)] * 3 + [0.5e-3] * 3)
     cov = np.diag(sd**2)
     unc = stimulation_uncertainty(stim, T, cov, perturbation)
@@ -232,7 +233,7 @@ def test_uncertainty_matches_monte_carlo(template: Anatomy, perturbation: str) -
     pts = []
     for delta in rng.multivariate_normal(np.zeros(6), cov, size=800):
         Tp = T @ _exp(delta) if perturbation == "right" else _exp(delta) @ T
-        s = template.stimulation_point(Tp)
+        s = stimulation_point(template, Tp)
         if s.hit:
             pts.append(s.point_head)
     emp = np.cov(np.array(pts).T)
@@ -249,7 +250,7 @@ def test_uncertainty_matches_monte_carlo(template: Anatomy, perturbation: str) -
 def test_uncertainty_conventions_and_edge_cases(template: Anatomy) -> None:
     t = target_from_label(template, "F3")
     T = coil_pose_for_target(t)
-    stim = template.stimulation_point(T)
+    stim = stimulation_point(template, T)
     J = stimulation_jacobian(stim, T, "right")
     # A pure translation along the coil axis does not move the point (it slides the ray).
     assert np.linalg.norm(J[:, 5]) < 1e-9
@@ -264,7 +265,7 @@ def test_uncertainty_conventions_and_edge_cases(template: Anatomy) -> None:
     with pytest.raises(ValueError, match="perturbation"):
         stimulation_jacobian(stim, T, "middle")  # type: ignore[arg-type]
     away = T @ make_T(so3_exp([np.pi, 0.0, 0.0]), np.zeros(3))
-    miss = template.stimulation_point(away)
+    miss = stimulation_point(template, away)
     unc = stimulation_uncertainty(miss, away, np.diag([1e-6] * 3 + [1e-6] * 3))
     assert not miss.hit and unc.sigma_mm == pytest.approx(1.0, rel=0.01)  # slides with coil
 

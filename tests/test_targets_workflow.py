@@ -21,6 +21,7 @@ from navapp.targeting import (
     coil_pose_for_target,
     default_target_name,
     guidance_errors,
+    stimulation_point,
     target_from_label,
 )
 
@@ -82,7 +83,7 @@ def test_a_wider_limit_of_the_active_target_turns_a_coil_on(anatomy: Anatomy, ri
         OnTargetThresholds.from_json({"gap_on_mm": [-2, 7], "gap_off_mm": [-4, 9]})
     )
     pose = coil_pose_for_target(c3, gap_m=0.005)
-    stim = anatomy.stimulation_point(pose)
+    stim = stimulation_point(anatomy, pose)
     errors = guidance_errors(c3, pose, stim)
     assert errors is not None and 4.0 < errors.gap_mm < 6.0 and errors.distance_mm < 1.0
 

@@ -12,7 +12,6 @@ import functools
 import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import trimesh
@@ -28,9 +27,6 @@ from navapp.anatomy.meshio import (
 )
 from navapp.anatomy.surface import SurfaceIndex
 from navapp.geometry import transform_points
-
-if TYPE_CHECKING:
-    from navapp.targeting import StimulationPoint
 
 TEMPLATE_DIR = Path(__file__).resolve().parents[2] / "assets" / "brain"
 TEMPLATE_FILES = {"lh": "lh.pial.ply", "rh": "rh.pial.ply", "scalp": "scalp.ply"}
@@ -194,14 +190,6 @@ class Anatomy:
         if self._inverse_cache is None or self._inverse_cache[0] != key:
             self._inverse_cache = (key, np.linalg.inv(T))
         return self._inverse_cache[1]
-
-    def stimulation_point(
-        self, T_head_coil: np.ndarray | None, T_head_mri: np.ndarray | None = None
-    ) -> StimulationPoint | None:
-        """First hit of the coil axis on the cortex; see ``navapp.targeting.stimulation_point``."""
-        from navapp.targeting import stimulation_point
-
-        return stimulation_point(self, T_head_coil, T_head_mri)
 
 
 @functools.cache

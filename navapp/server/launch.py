@@ -18,7 +18,7 @@ from navapp.netaddr import is_loopback
 from navapp.server.service.app import NavApp
 from navapp.server.web.server import Server, new_token, self_signed_context
 from navapp.streams import StreamHub
-from navapp.targeting import OnTargetThresholds, Target
+from navapp.targeting import OnTargetThresholds, Target, stimulation_point
 
 DEMO_TARGETS = ("C3", "F3")
 
@@ -73,7 +73,7 @@ def target_from_coil_pose(
 ) -> Target | None:
     """The target a coil pose stimulates: its cortex point, with the pose's own axis and
     handle (so holding the coil there is on target), in the MRI frame."""
-    stim = anatomy.stimulation_point(T_head_coil, T_head_mri)
+    stim = stimulation_point(anatomy, T_head_coil, T_head_mri)
     if stim is None or not stim.hit:
         return None
     A = np.linalg.inv(T_head_mri)
