@@ -39,9 +39,9 @@ from navapp.calibration.intrinsics import (
     save_calibration,
 )
 from navapp.calibration.layout import coil_centre_from_pivot, estimate_layout
-from navapp.cameras.recording import Recording
 from navapp.config import Rig, RigError, load_rig, save_rig
 from navapp.printkit import DEFAULT_DPI, PAGE_SIZES_MM, parse_ids, print_tags
+from navapp.recording import Recording
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp")
 VIDEO_FRAMES_EXAMINED = 300  # a video is subsampled to about this many frames by default

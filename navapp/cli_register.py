@@ -47,8 +47,8 @@ def _cmd_register(args: argparse.Namespace) -> int:
     """Errors a user can fix are caught by ``navapp.cli.main`` (one line, status 2)."""
     from navapp.anatomy import Anatomy
     from navapp.atomicio import check_writable
-    from navapp.cameras.recording import Recording
     from navapp.offline import iter_track, prepare_rig
+    from navapp.recording import Recording
 
     check_writable(args.out)  # before the tracking, not after
     rec = Recording.open(args.rec)

@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 
 from navapp import atomicio
-from navapp.cameras.recording import FrameError, FrameInfo, Recording, decode_gray
 from navapp.config import Rig
 from navapp.geometry import as_list
 from navapp.navigation import Navigator, frame_json
+from navapp.recording import FrameError, FrameInfo, Recording, decode_gray
 from navapp.tracking.tracker import FrameResult, Tracker
 from navapp.workers import shared_pool
 

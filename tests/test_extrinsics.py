@@ -24,7 +24,6 @@ from navapp.calibration.extrinsics import (
     solve_extrinsics,
     spread_frames,
 )
-from navapp.cameras.recording import FrameInfo, Recording, RecordingWriter
 from navapp.config import BodySpec, CameraModel, Rig, TagSpec, load_rig
 from navapp.geometry import (
     inv_T,
@@ -36,6 +35,7 @@ from navapp.geometry import (
     tag_corners_tag,
     transform_points,
 )
+from navapp.recording import FrameInfo, Recording, RecordingWriter
 from navapp.tracking.detect import TagDetection, make_detector
 from navapp.tracking.tracker import Tracker
 

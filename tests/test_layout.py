@@ -22,9 +22,9 @@ from navapp.calibration.layout import (
     layout_errors,
     learn_layout,
 )
-from navapp.cameras.recording import Recording, RecordingWriter
 from navapp.config import BodySpec, Rig, load_rig, save_rig
 from navapp.geometry import inv_T, make_T, rotation_angle_rad, so3_exp, transform_points
+from navapp.recording import Recording, RecordingWriter
 from navapp.tracking.tracker import Tracker
 from tests.test_extrinsics import body_poses, make_rig, relative_errors, synthesize
 

@@ -12,7 +12,6 @@ import cv2
 import numpy as np
 import pytest
 
-from navapp.cameras.recording import RecordingWriter
 from navapp.cli import main
 from navapp.config import BodySpec, CameraModel, Rig, TagSpec
 from navapp.geometry import (
@@ -25,6 +24,7 @@ from navapp.geometry import (
     transform_points,
     undistort_pixels,
 )
+from navapp.recording import RecordingWriter
 
 W, H, SS = 1280, 720, 3  # image size and supersampling
 FX = (W / 2) / np.tan(np.radians(65 / 2))

@@ -5,14 +5,14 @@ import re
 import numpy as np
 import pytest
 
-from navapp.cameras.recording import (
+from navapp.config import rig_from_dict
+from navapp.recording import (
     FrameError,
     Recording,
     RecordingError,
     RecordingWriter,
     decode_gray,
 )
-from navapp.config import rig_from_dict
 
 
 def _write(tmp_path, rig_dict, n=3):

@@ -24,9 +24,9 @@ import websockets
 from navapp.calibration.intrinsics import CameraIntrinsics, save_calibration
 from navapp.cameras.frames import CameraFrame, FrameSet
 from navapp.cameras.live_recording import LiveRecorder
-from navapp.cameras.recording import Recording
 from navapp.geometry import inv_T, project_points
 from navapp.offline import track_to_file
+from navapp.recording import Recording
 from navapp.server.launch import demo_app
 from navapp.server.service.loop_thread import AppThread, wait_until
 from navapp.server.web.server import Server

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from navapp.cameras.recording import Recording
+from navapp.coilmesh import MeshPart
 from navapp.config import TagSpec, load_rig
 from navapp.geometry import inv_T, make_T, project_points, tag_corners_tag, transform_points
+from navapp.recording import Recording
 from navapp.sim import SimScene, get_params, simulate
-from navapp.sim.bodies import MeshPart
 from navapp.sim.presets import CoilTargetSpec, Motion
 
 ARUCO_DICT = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)

@@ -38,7 +38,6 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix
 
-from navapp.cameras.recording import FrameError, FrameInfo, Recording
 from navapp.config import CameraModel, Rig, TagSpec
 from navapp.errors import UserError
 from navapp.geometry import (
@@ -52,6 +51,7 @@ from navapp.geometry import (
     tag_corners_tag,
     transform_points,
 )
+from navapp.recording import FrameError, FrameInfo, Recording
 from navapp.tracking.detect import TagDetection, TagDetector, make_detector
 from navapp.tracking.refine import refine_tag, refined_view
 from navapp.tracking.tag_pose import estimate_tag_pose

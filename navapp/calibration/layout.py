@@ -53,7 +53,6 @@ from navapp.calibration.extrinsics import (
     collect_detections,
 )
 from navapp.calibration.pivot import PivotError, pivot_calibration
-from navapp.cameras.recording import Recording
 from navapp.config import BodySpec, Rig, TagSpec
 from navapp.geometry import (
     inv_T,
@@ -62,6 +61,7 @@ from navapp.geometry import (
     so3_log,
     tag_corners_tag,
 )
+from navapp.recording import Recording
 from navapp.tracking.detect import TagDetector
 from navapp.tracking.tag_pose import estimate_tag_pose
 

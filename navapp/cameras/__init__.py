@@ -1,1 +1,1 @@
-"""Frame sources: recording folders, the synthetic rig, webcams, browser uploads."""
+"""Frame sources: webcams, browser uploads, live recording (the simulated rig: navapp.sim)."""

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from navapp.cameras.frames import FrameSet
-from navapp.cameras.recording import RecordingWriter
 from navapp.config import Rig
+from navapp.recording import RecordingWriter
 
 PENDING_FRAME_SETS = 8  # ~0.25 s at 30 fps: absorbs a disk hiccup, not a slow disk
 

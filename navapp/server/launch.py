@@ -32,12 +32,13 @@ def demo_app(
     session_dir: str | Path | None = None,
 ) -> NavApp:
     """The simulated rig with the pointer registration done and the simulator's targets."""
-    from navapp.cameras.synthetic_source import SimLoopSource, simulated_registration
+    from navapp.sim.digitization import simulated_registration
+    from navapp.sim.live_source import SimLoopSource
 
     source = SimLoopSource(preset, seed, image_scale=image_scale, loop_s=loop_s)
     source.start()
     anatomy = Anatomy.load_template()
-    icp, fids = simulated_registration(source.scene, anatomy)
+    icp, fids = simulated_registration(source.scene.head, anatomy)
     try:
         app = NavApp(
             source,

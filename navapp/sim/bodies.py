@@ -1,50 +1,29 @@
-"""Geometry of the simulated bodies: the head surface, the figure-8 coil and their tags.
+"""Geometry of the simulated bodies: the head surface, the stylus and their tags.
 
 The head is any closed triangle mesh in the head frame (``HeadModel.from_mesh``): an
 ellipsoid, or a scalp mesh such as the template's (assets/brain/scalp.ply) placed by a
 known ``T_head_mesh`` (``HeadModel.from_file``). Bodies are lists of ``MeshPart``: the
 renderer draws each part as one depth layer (exact for convex parts) and resolves
-overlaps between parts per pixel; the stylus (``stylus``) is built from convex parts.
+overlaps between parts per pixel; the stylus (``stylus``) is built from convex parts. The
+figure-8 coil is ``navapp.coilmesh``'s, the one the live scene draws.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import trimesh
 
+from navapp.coilmesh import MeshPart
 from navapp.config import TagSpec
 from navapp.geometry import make_T, so3_exp, transform_points
-from navapp.sim.presets import CoilSpec, HeadSpec, HeadTagSpec, PointerSpec
+from navapp.sim.presets import HeadSpec, HeadTagSpec, PointerSpec
 
 Array = np.ndarray
 
 SKIN_BGR = (0.52, 0.62, 0.80)
 HAIR_BGR = (0.08, 0.10, 0.13)
-
-
-@dataclass(frozen=True)
-class MeshPart:
-    """A triangle mesh in its body's frame with a flat albedo per face (BGR, 0..1)."""
-
-    name: str
-    vertices: Array  # (n, 3) metres, body frame
-    faces: Array  # (m, 3) int
-    albedo_bgr: Array  # (m, 3)
-    face_normals: Array  # (m, 3) unit, outward, body frame
-
-    @classmethod
-    def from_trimesh(cls, name: str, mesh: trimesh.Trimesh, albedo_bgr: Array) -> MeshPart:
-        albedo = np.broadcast_to(np.asarray(albedo_bgr, float), (len(mesh.faces), 3)).copy()
-        return cls(
-            name,
-            np.asarray(mesh.vertices, float),
-            np.asarray(mesh.faces, np.int64),
-            albedo,
-            np.asarray(mesh.face_normals, float),
-        )
 
 
 class HeadModel:
@@ -191,55 +170,6 @@ def place_head_tag(head: HeadModel, spec: HeadTagSpec) -> Array:
     h = head.height_above_plane(p, n, pts)
     offset = max(0.0, float(np.max(h))) + spec.proud_m
     return make_T(np.column_stack([x, y, n]), p + offset * n)
-
-
-def _box(extents: Array, T: Array) -> trimesh.Trimesh:
-    return trimesh.creation.box(extents=extents, transform=T)
-
-
-def figure8_coil(spec: CoilSpec) -> tuple[list[MeshPart], Array]:
-    """Parts of a figure-8 coil and ``T_coil_tag`` of its tag, in the coil frame.
-
-    Coil frame (docs/design.md): origin at the centre of the scalp-facing surface, +z into the
-    head, +x along the handle. The wings lie side by side along y; everything else is at
-    z < 0. The tag sits on a plate raised on a post above the junction of the wings and
-    tilted away from the handle (towards the patient's face when the handle points
-    backwards), where front and side cameras see it in most coil poses.
-    """
-    r, th = spec.wing_radius_m, spec.thickness_m
-    parts: list[MeshPart] = []
-    for side, name in ((1, "wing_left"), (-1, "wing_right")):
-        cyl = trimesh.creation.cylinder(
-            radius=r,
-            height=th,
-            sections=48,
-            transform=make_T(np.eye(3), [0.0, side * (r + spec.wing_gap_m / 2), -th / 2]),
-        )
-        parts.append(MeshPart.from_trimesh(name, cyl, (0.17, 0.15, 0.14)))
-    rise = np.radians(spec.handle_rise_deg)
-    R_handle = so3_exp([0.0, rise, 0.0])  # +x -> (cos, 0, -sin): rises away from the head
-    start = np.array([0.6 * r, 0.0, -th / 2 - 0.002])
-    centre = start + R_handle[:, 0] * spec.handle_length_m / 2
-    ext = [spec.handle_length_m, spec.handle_width_m, spec.handle_height_m]
-    parts.append(MeshPart.from_trimesh("handle", _box(ext, make_T(R_handle, centre)), (0.12,) * 3))
-
-    tilt = np.radians(spec.mount_tilt_deg)
-    z_tag = np.array([-np.sin(tilt), 0.0, -np.cos(tilt)])  # away from the head, tilted to -x
-    y_tag = np.array([-np.cos(tilt), 0.0, np.sin(tilt)])  # up the image: away from the handle
-    x_tag = np.cross(y_tag, z_tag)
-    R_tag = np.column_stack([x_tag, y_tag, z_tag])
-    plate_centre = np.array([spec.mount_x_m, 0.0, -spec.mount_height_m])
-    t = spec.mount_plate_thickness_m
-    plate = _box([spec.mount_plate_m, spec.mount_plate_m, t], make_T(R_tag, plate_centre))
-    parts.append(MeshPart.from_trimesh("mount_plate", plate, (0.30, 0.30, 0.31)))
-    post_half = 0.006
-    # The post's top stops at the plate's underside so it never pokes through the tag.
-    z_top = -spec.mount_height_m + (t / 2 + post_half * np.sin(tilt)) / np.cos(tilt)
-    post_c = [spec.mount_x_m, 0.0, (z_top - th) / 2]
-    post = _box([2 * post_half, 2 * post_half, -th - z_top], make_T(np.eye(3), post_c))
-    parts.append(MeshPart.from_trimesh("mount_post", post, (0.22, 0.22, 0.22)))
-    T_coil_tag = make_T(R_tag, plate_centre + (t / 2 + 0.0005) * z_tag)
-    return parts, T_coil_tag
 
 
 def stylus(spec: PointerSpec) -> tuple[list[MeshPart], list[TagSpec], Array]:

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from navapp.anatomy import Anatomy, IcpResult, refine_icp, register_fiducials
 from navapp.anatomy.digitize import SessionStep
 from navapp.geometry import inv_T, make_T, so3_exp, so3_log, transform_points
 from navapp.sim.bodies import HeadModel
@@ -364,3 +365,28 @@ class DigitizationScript:
             return self._pivot(frame)
         T_h = self._move(i, frame, t) if seg.kind == "move" else self._pose_head(seg, frame, t)
         return self.T_world_head(t) @ T_h
+
+
+def simulated_registration(
+    head: HeadModel, anatomy: Anatomy, n_points: int = 80, seed: int = 0
+) -> tuple[IcpResult, dict[str, Array]]:
+    """What the pointer workflow would give on the simulated ``head``: ``T_head_mri``.
+
+    Fiducials are digitized where the template's fiducial directions leave the simulated
+    head; scalp points are collected over its upper half; then the usual fiducial fit and
+    scaled ICP. Returns the ICP result (``T_head_mri``, ``rms_mm``) and the fiducials.
+    """
+    fids_head = {k: head.surface(v)[0] for k, v in anatomy.fiducials_mri.items()}
+    reg = register_fiducials(anatomy.fiducials_mri, fids_head, scaling="isotropic")
+    rng = np.random.default_rng(seed)
+    dirs = rng.normal(size=(n_points * 3, 3))
+    dirs = dirs[dirs[:, 2] > 0.1][:n_points]
+    pts = np.array([head.surface(d)[0] for d in dirs])
+    icp = refine_icp(
+        anatomy.scalp_index,
+        pts,
+        reg,
+        scaling="anisotropic",
+        landmarks=(anatomy.fiducials_mri, fids_head),
+    )
+    return icp, fids_head

@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass, field, replace
 
 from navapp.anatomy.model import TEMPLATE_DIR
+from navapp.coilmesh import CoilSpec
 
 Vec3 = tuple[float, float, float]
 
@@ -47,26 +48,6 @@ class HeadTagSpec:
     direction_head: Vec3
     size_m: float = 0.024
     proud_m: float = 0.002  # gap between the surface and the tag plane (sticker on a mount)
-
-
-@dataclass(frozen=True)
-class CoilSpec:
-    """Figure-8 coil body and its tag mount, in the coil frame (see docs/design.md)."""
-
-    wing_radius_m: float = 0.035
-    wing_gap_m: float = 0.002  # between the two wings along y
-    thickness_m: float = 0.015
-    handle_length_m: float = 0.17
-    handle_width_m: float = 0.034
-    handle_height_m: float = 0.024
-    handle_rise_deg: float = 12.0  # the handle rises away from the head
-    tag_id: int = 4
-    tag_size_m: float = 0.030
-    mount_height_m: float = 0.045  # tag mount plate centre above the scalp-facing surface
-    mount_x_m: float = 0.0  # along the handle axis
-    mount_tilt_deg: float = 35.0  # tag normal tilted from -z towards -x (away from the handle)
-    mount_plate_m: float = 0.044  # edge of the square plate carrying the tag
-    mount_plate_thickness_m: float = 0.003
 
 
 @dataclass(frozen=True)

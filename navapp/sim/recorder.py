@@ -21,9 +21,9 @@ from pathlib import Path
 
 from navapp import atomicio
 from navapp.anatomy.digitize import session_to_json
-from navapp.cameras.recording import RecordingWriter
 from navapp.config import save_rig
 from navapp.geometry import as_list, inv_T, transform_points
+from navapp.recording import RecordingWriter
 from navapp.sim.presets import SimParams
 from navapp.sim.scene import SceneState, SimScene
 

@@ -22,9 +22,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from navapp.anatomy.digitize import SessionStep
+from navapp.coilmesh import MeshPart, figure8_coil
 from navapp.config import BodySpec, CameraModel, Rig, TagSpec
 from navapp.geometry import inv_T, look_at_T_world_cam, make_T, so3_exp
-from navapp.sim.bodies import HeadModel, MeshPart, figure8_coil, place_head_tag, stylus
+from navapp.sim.bodies import HeadModel, place_head_tag, stylus
 from navapp.sim.digitization import DigitizationScript, PoseChooser, ViewCamera, parked_pose
 from navapp.sim.events import CameraEvent, EventSchedule
 from navapp.sim.motion import (

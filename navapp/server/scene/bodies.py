@@ -121,8 +121,7 @@ class BodyNodes:
             "/head/stim_sigma", radius=1.0, color=STIM, opacity=0.35, visible=False, scale=0.001
         )
         self.h["/coil"] = s.add_frame("/coil", show_axes=False, visible=False)
-        from navapp.sim.bodies import figure8_coil
-        from navapp.sim.presets import CoilSpec
+        from navapp.coilmesh import CoilSpec, figure8_coil
 
         parts, _ = figure8_coil(CoilSpec())
         for p in parts:

@@ -22,10 +22,9 @@ import subprocess
 import sys
 import threading
 from collections.abc import AsyncIterator
-from typing import Any, BinaryIO
+from typing import BinaryIO
 
 import cv2
-import numpy as np
 
 from navapp.cameras.frames import CameraFrame, FrameSet, now_s
 from navapp.config import Rig
@@ -86,7 +85,7 @@ class SimLoopSource:
             return
         preset, seed, scale, frames, q = self._args
         # A plain child interpreter (not multiprocessing): works whatever the main module is.
-        cmd = [sys.executable, "-m", "navapp.cameras.synthetic_source"]
+        cmd = [sys.executable, "-m", "navapp.sim.live_source"]
         cmd += [preset, str(seed), repr(scale), str(frames), str(q)]
         self._proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stdin=subprocess.DEVNULL)
         self._reader = threading.Thread(
@@ -182,32 +181,6 @@ class SimLoopSource:
             with contextlib.suppress(subprocess.TimeoutExpired):
                 self._proc.wait(timeout=2)
         self._proc = None
-
-
-def simulated_registration(scene: Any, anatomy: Any, n_points: int = 80, seed: int = 0):
-    """What the pointer workflow would give on the simulated head: ``T_head_mri``.
-
-    Fiducials are digitized where the template's fiducial directions leave the simulated
-    head; scalp points are collected over its upper half; then the usual fiducial fit and
-    scaled ICP. Returns the ICP result (``T_head_mri``, ``rms_mm``) and the fiducials.
-    """
-    from navapp.anatomy import refine_icp, register_fiducials
-
-    head = scene.head
-    fids_head = {k: head.surface(v)[0] for k, v in anatomy.fiducials_mri.items()}
-    reg = register_fiducials(anatomy.fiducials_mri, fids_head, scaling="isotropic")
-    rng = np.random.default_rng(seed)
-    dirs = rng.normal(size=(n_points * 3, 3))
-    dirs = dirs[dirs[:, 2] > 0.1][:n_points]
-    pts = np.array([head.surface(d)[0] for d in dirs])
-    icp = refine_icp(
-        anatomy.scalp_index,
-        pts,
-        reg,
-        scaling="anisotropic",
-        landmarks=(anatomy.fiducials_mri, fids_head),
-    )
-    return icp, fids_head
 
 
 if __name__ == "__main__":
