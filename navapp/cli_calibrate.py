@@ -22,9 +22,9 @@ import cv2
 
 from navapp.atomicio import check_writable
 from navapp.calibration.boards import BOARD_KINDS, BoardSpec, print_board
+from navapp.calibration.camera_check import check_extrinsics
 from navapp.calibration.extrinsics import (
     calibration_record,
-    check_extrinsics,
     collect_detections,
     estimate_extrinsics,
 )

@@ -15,10 +15,9 @@ import cv2
 import numpy as np
 import pytest
 
+from navapp.calibration.bundle import ExtrinsicsError, FrameDetections
 from navapp.calibration.extrinsics import (
-    ExtrinsicsError,
     ExtrinsicsResult,
-    FrameDetections,
     detect_frame_set,
     estimate_extrinsics,
     solve_extrinsics,

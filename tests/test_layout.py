@@ -11,11 +11,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from navapp.calibration.extrinsics import (
-    FrameDetections,
-    check_extrinsics,
-    collect_detections,
-)
+from navapp.calibration.bundle import FrameDetections
+from navapp.calibration.camera_check import check_extrinsics
+from navapp.calibration.extrinsics import collect_detections
 from navapp.calibration.layout import (
     LayoutError,
     coil_centre_from_pivot,

@@ -2,7 +2,7 @@
 
 Nobody should measure sticker positions with a ruler. A few seconds of the body
 moving in front of the cameras fix every tag's ``T_body_tag`` by the same bundle
-adjustment that places the cameras (``calibration.extrinsics``), with one more
+adjustment that places the cameras (``calibration.bundle``), with one more
 unknown pose per learned tag.
 
 The body frame is the reference tag's ``T_body_tag`` as rig.json gives it, kept
@@ -37,21 +37,21 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from navapp.calibration.extrinsics import (
+from navapp.calibration.bundle import (
     FEW_VIEWS,
     HUBER_PX,
     MIN_SHARED_VIEWS,
     ExtrinsicsError,
     FrameDetections,
-    _build_bundle,
-    _orthonormal,
-    _per_camera_body_poses,
-    _reindex_poses,
-    _robust_mean_pose,
-    _spanning_tree,
     adjust_bundle,
-    collect_detections,
+    build_bundle,
+    orthonormal,
+    per_camera_body_poses,
+    reindex_poses,
+    robust_mean_pose,
+    spanning_tree,
 )
+from navapp.calibration.extrinsics import collect_detections
 from navapp.calibration.pivot import PivotError, pivot_calibration
 from navapp.config import BodySpec, Rig, TagSpec
 from navapp.geometry import (
@@ -165,7 +165,7 @@ def _place_by_covisibility(
     edges: dict[tuple[int, int], tuple[np.ndarray, int]] = {}
     for (a, b), Ts in samples.items():
         if len(Ts) >= MIN_SHARED_VIEWS:
-            T_ab, n_in = _robust_mean_pose(np.array(Ts))
+            T_ab, n_in = robust_mean_pose(np.array(Ts))
             if n_in >= MIN_SHARED_VIEWS:
                 edges[(a, b)] = (T_ab, n_in)
                 edges[(b, a)] = (inv_T(T_ab), n_in)
@@ -209,7 +209,7 @@ def _hand_eye(
         method=cv2.CALIB_HAND_EYE_PARK,
     )
     T_bt = make_T(R, np.ravel(t))
-    T_wc, _ = _robust_mean_pose(
+    T_wc, _ = robust_mean_pose(
         np.array([Tw @ T_bt @ Ttc for Tw, Ttc in zip(T_world_body, T_tc, strict=True)])
     )
     return T_bt, T_wc
@@ -226,15 +226,15 @@ def _initial_layout(
     placed = {tid: T_body_ref @ T for tid, T in T_ref_tag.items()}
     notes = []
     if solve_cams:
-        views, _ = _per_camera_body_poses(_with_layout(rig, body, placed), detections)
-        T_wc, _ = _spanning_tree(_with_layout(rig, body, placed), views, require_all=False)
+        views, _ = per_camera_body_poses(_with_layout(rig, body, placed), detections)
+        T_wc, _ = spanning_tree(_with_layout(rig, body, placed), views, require_all=False)
     else:
         T_wc = [c.T_world_cam for c in rig.cameras]
     progress = True
     while progress and (len(placed) < len(tags) or any(T is None for T in T_wc)):
         progress = False
         part = _with_layout(rig, body, placed)
-        views, _ = _per_camera_body_poses(part, detections)
+        views, _ = per_camera_body_poses(part, detections)
         T_wb = _world_body_poses(part, views, T_wc)
         for tid in [t for t in tags if t not in placed]:
             samples = [
@@ -243,7 +243,7 @@ def _initial_layout(
                 if tid in per_tag and T_wc[k] is not None and (f, body) in T_wb
             ]
             if len(samples) >= MIN_SHARED_VIEWS:
-                placed[tid], _ = _robust_mean_pose(np.array(samples))
+                placed[tid], _ = robust_mean_pose(np.array(samples))
                 progress = True
         for k in [k for k, T in enumerate(T_wc) if T is None]:
             samples = [
@@ -252,7 +252,7 @@ def _initial_layout(
                 if k in per_cam and key in T_wb
             ]
             if len(samples) >= MIN_SHARED_VIEWS:
-                T_wc[k], _ = _robust_mean_pose(np.array(samples))
+                T_wc[k], _ = robust_mean_pose(np.array(samples))
                 progress = True
         if progress:
             continue
@@ -337,10 +337,10 @@ def learn_layout(
     t0 = time.perf_counter()
     placed, T_wc, notes = _initial_layout(rig, body, reference, detections, solve_cams)
     rig0 = _with_layout(rig, body, placed)
-    views, warnings = _per_camera_body_poses(rig0, detections)
-    T_wb, obs, keys = _build_bundle(rig0, views, T_wc, min_cams=1)
+    views, warnings = per_camera_body_poses(rig0, detections)
+    T_wb, obs, keys = build_bundle(rig0, views, T_wc, min_cams=1)
     counts = np.bincount(obs.pose, minlength=len(T_wb))
-    obs, T_wb, keys = _reindex_poses(obs.take(counts[obs.pose] >= 2), T_wb, keys)
+    obs, T_wb, keys = reindex_poses(obs.take(counts[obs.pose] >= 2), T_wb, keys)
     learned = [t for t in ids if t != reference]
     slot = {tid: i for i, tid in enumerate(learned)}
     sizes = {t.id: t.size_m for t in rig.bodies[body].tags}
@@ -365,12 +365,12 @@ def learn_layout(
     )
     t2 = time.perf_counter()
     layout = {reference: placed[reference]} | {
-        t: _orthonormal(adj.T_body_tag[slot[t]]) for t in learned
+        t: orthonormal(adj.T_body_tag[slot[t]]) for t in learned
     }
     out_rig = _with_layout(rig, body, layout)
     if solve_cams:
         out_rig = out_rig.with_camera_poses(
-            {c.name: _orthonormal(T) for c, T in zip(rig.cameras, adj.T_world_cam, strict=True)}
+            {c.name: orthonormal(T) for c, T in zip(rig.cameras, adj.T_world_cam, strict=True)}
         )
     e2 = np.sum(adj.residuals**2, axis=-1)
     o = adj.obs

@@ -28,14 +28,9 @@ import cv2
 import numpy as np
 
 from navapp.calibration.boards import BoardSpec
-from navapp.calibration.extrinsics import (
-    ExtrinsicsCheck,
-    ExtrinsicsError,
-    FrameDetections,
-    calibration_record,
-    check_extrinsics,
-    detect_frame_set,
-)
+from navapp.calibration.bundle import ExtrinsicsError, FrameDetections
+from navapp.calibration.camera_check import ExtrinsicsCheck, check_extrinsics
+from navapp.calibration.extrinsics import calibration_record, detect_frame_set
 from navapp.calibration.intrinsics import (
     COVERAGE_GRID,
     DEFAULT_MAX_VIEWS,
