@@ -1,0 +1,220 @@
+"""Targets and pulses of a session as CSV and JSON (``navapp export-session``, the app).
+
+The columns follow Brainsight and Localite exports: time, target, position, orientation,
+distance to target, angular errors, with the unit in every column name (``_mm``, ``_deg``).
+Text cells never start a spreadsheet formula (``csv_text_cell``).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from navapp import atomicio
+from navapp.geometry import quat_wxyz_from_R, transform_points
+from navapp.session.records import SessionError, iso_time
+from navapp.session.state import SessionState
+from navapp.targeting import OnTargetThresholds, Target
+
+
+def _xyz(prefix: str, v: np.ndarray | None, scale: float = 1e3, unit: str = "mm") -> dict:
+    """x, y, z columns: millimetres to 0.1 um, unit vectors (no unit) to 1e-7."""
+    names = [f"{prefix}_{a}_{unit}" if unit else f"{prefix}_{a}" for a in "xyz"]
+    if v is None:
+        return dict.fromkeys(names)
+    digits = 4 if unit else 7
+    return {n: round(float(x) * scale, digits) for n, x in zip(names, v, strict=True)}
+
+
+TARGET_VECTORS = ("point_mri", "entry_mri", "axis_mri", "handle_mri", "normal_mri")
+# A target's own on-target limits (empty cells: the defaults), column -> (field, index).
+THRESHOLD_COLUMNS = {
+    "th_distance_enter_mm": ("distance_mm", 0),
+    "th_distance_leave_mm": ("distance_mm", 1),
+    "th_tilt_enter_deg": ("tilt_deg", 0),
+    "th_tilt_leave_deg": ("tilt_deg", 1),
+    "th_twist_enter_deg": ("handle_deg", 0),
+    "th_twist_leave_deg": ("handle_deg", 1),
+    "th_gap_on_min_mm": ("gap_on_mm", 0),
+    "th_gap_on_max_mm": ("gap_on_mm", 1),
+    "th_gap_off_min_mm": ("gap_off_mm", 0),
+    "th_gap_off_max_mm": ("gap_off_mm", 1),
+    "th_dwell_on_s": ("dwell_on_s", None),
+    "th_dwell_off_s": ("dwell_off_s", None),
+}
+
+
+def _threshold_cells(th: OnTargetThresholds | None) -> dict:
+    if th is None:
+        return dict.fromkeys(THRESHOLD_COLUMNS)
+    j = th.to_json()
+    return {c: j[f] if i is None else j[f][i] for c, (f, i) in THRESHOLD_COLUMNS.items()}
+
+
+def target_rows(targets: dict[str, Target], active_id: str | None) -> list[dict]:
+    """One row per target, MRI frame: points in mm, directions as unit vectors."""
+    rows = []
+    for tid, t in targets.items():
+        row: dict[str, Any] = {"id": tid, "name": t.name, "active": tid == active_id}
+        for k in TARGET_VECTORS:
+            is_point = k in ("point_mri", "entry_mri")
+            row |= _xyz(k, getattr(t, k), 1e3 if is_point else 1.0, "mm" if is_point else "")
+        row["source"] = t.source
+        row |= _threshold_cells(t.thresholds)
+        rows.append(row)
+    return rows
+
+
+def pulse_rows(state: SessionState) -> list[dict]:
+    """One row per pulse, Brainsight/Localite-like: time, target, coil position (head
+    frame, mm) and orientation (quaternion w,x,y,z), stimulation point, distance to target
+    and angular errors (deg)."""
+    t0 = state.created_s
+    rows = []
+    for i, p in enumerate(state.pulses, 1):
+        ev = p.event
+        T = ev.T_head_coil
+        q = None if T is None else quat_wxyz_from_R(np.asarray(T)[:3, :3])
+        stim_head = None if ev.stim is None else ev.stim.point_head
+        stim_mri = None
+        if stim_head is not None and ev.T_head_mri is not None:
+            stim_mri = transform_points(np.linalg.inv(ev.T_head_mri), stim_head)
+        e = ev.errors
+        row: dict[str, Any] = {
+            "index": i,
+            "time": iso_time(p.wall_s),
+            "session_time_s": None if t0 is None else round(p.wall_s - t0, 3),
+            "label": ev.label,
+            "target": "" if ev.target is None else ev.target.name,
+        }
+        row |= _xyz("coil_head", None if T is None else np.asarray(T)[:3, 3])
+        row |= dict(
+            zip(
+                ("coil_head_qw", "coil_head_qx", "coil_head_qy", "coil_head_qz"), _q(q), strict=True
+            )
+        )
+        row |= _xyz("stim_head", stim_head) | _xyz("stim_mri", stim_mri)
+        row |= {
+            "distance_to_target_mm": None if e is None else round(e.distance_mm, 3),
+            "angle_error_deg": None if e is None else round(e.tilt_deg, 3),
+            "twist_error_deg": None if e is None else round(e.handle_deg, 3),
+            "depth_error_mm": None if e is None else round(e.gap_mm, 3),
+            "coil_offset_mm": None if e is None else round(e.coil_offset_mm, 3),
+            "on_target": ev.on_target,
+            "axis_hit": None if ev.stim is None else ev.stim.hit,
+            "sigma_mm": None if ev.uncertainty is None else round(ev.uncertainty.sigma_mm, 3),
+        }
+        rows.append(row)
+    return rows
+
+
+def _q(q: np.ndarray | None) -> list[float | None]:
+    return [None] * 4 if q is None else [round(float(x), 6) for x in q]
+
+
+FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
+
+
+def csv_text_cell(text: str) -> str:
+    """A text cell a spreadsheet shows as text, never runs as a formula: one that starts
+    with ``= + - @`` (after any quotes) gets a leading ``'``, which ``csv_text_value``
+    removes again (numbers are written as numbers, so ``-12.5`` stays a number)."""
+    return "'" + text if text.lstrip("'").startswith(FORMULA_START) else text
+
+
+def csv_text_value(cell: str) -> str:
+    """The text a ``csv_text_cell`` was made from."""
+    return cell[1:] if cell.startswith("'") and cell.lstrip("'").startswith(FORMULA_START) else cell
+
+
+def _csv_cell(v: Any) -> Any:
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return int(v)
+    return csv_text_cell(v) if isinstance(v, str) else v
+
+
+def rows_csv(rows: list[dict], header: list[str]) -> str:
+    """CSV text; ``None`` is an empty cell, booleans are 1/0, text cells never formulas."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=header, lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: _csv_cell(v) for k, v in r.items()})
+    return buf.getvalue()
+
+
+def targets_csv(targets: dict[str, Target], active_id: str | None) -> str:
+    return rows_csv(target_rows(targets, active_id), TARGET_COLUMNS)
+
+
+def targets_json(targets: dict[str, Target], active_id: str | None) -> dict:
+    return {
+        "format": "navapp-targets/1",
+        "frame": "mri",
+        "active": active_id,
+        "targets": target_rows(targets, active_id),
+    }
+
+
+def pulses_csv(state: SessionState) -> str:
+    return rows_csv(pulse_rows(state), PULSE_COLUMNS)
+
+
+def pulses_json(state: SessionState) -> dict:
+    """The table's rows, each with the full recorded event (poses, covariance, target)."""
+    rows = pulse_rows(state)
+    for r, p in zip(rows, state.pulses, strict=True):
+        r["event"] = p.event.to_json()
+    return {"format": "navapp-pulses/1", "frame": "head", "pulses": rows}
+
+
+def write_exports(state: SessionState, folder: Path) -> list[Path]:
+    """The four export files, each written atomically (a reader never sees half a file)."""
+    out = {
+        "targets.csv": targets_csv(state.targets, state.active_id),
+        "targets.json": json.dumps(targets_json(state.targets, state.active_id), indent=1),
+        "pulses.csv": pulses_csv(state),
+        "pulses.json": json.dumps(pulses_json(state), indent=1),
+    }
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        return [atomicio.write_text(folder / name, text) for name, text in out.items()]
+    except OSError as e:
+        raise SessionError(f"{e.filename}: cannot write ({e.strerror})") from None
+
+
+TARGET_COLUMNS = [
+    "id",
+    "name",
+    "active",
+    *(f"{k}_{a}_mm" for k in TARGET_VECTORS[:2] for a in "xyz"),
+    *(f"{k}_{a}" for k in TARGET_VECTORS[2:] for a in "xyz"),
+    "source",
+    *THRESHOLD_COLUMNS,
+]
+PULSE_COLUMNS = [
+    "index",
+    "time",
+    "session_time_s",
+    "label",
+    "target",
+    *(f"coil_head_{a}_mm" for a in "xyz"),
+    *(f"coil_head_q{a}" for a in "wxyz"),
+    *(f"stim_head_{a}_mm" for a in "xyz"),
+    *(f"stim_mri_{a}_mm" for a in "xyz"),
+    "distance_to_target_mm",
+    "angle_error_deg",
+    "twist_error_deg",
+    "depth_error_mm",
+    "coil_offset_mm",
+    "on_target",
+    "axis_hit",
+    "sigma_mm",
+]
