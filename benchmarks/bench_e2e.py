@@ -42,7 +42,7 @@ def run(workdir: Path, coil_frames: int, seed: int, image_scale: float) -> None:
     t0 = time.perf_counter()
     if not (rec / "session.json").exists():
         with SimScene("registration", seed) as sc:
-            n = sc.session_frames + coil_frames
+            n = sc.digitization_frames + coil_frames
         simulate(rec, "registration", n, seed, image_scale=image_scale)
         print(f"rendered {n} frames in {time.perf_counter() - t0:.0f} s")
     else:

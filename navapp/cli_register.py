@@ -1,10 +1,10 @@
 """`navapp register REC --out registration.json`: the template brain registered to the head.
 
 Tracks the frames of the recording's digitization steps (``REC/session.json``: pivot,
-fiducials, scalp sweep), runs ``navapp.anatomy.digitize.register_session`` and writes
+fiducials, scalp sweep), runs ``navapp.anatomy.digitize.register_digitization`` and writes
 ``{"T_head_mri": 4x4, "fre_mm": {...}, "icp_rms_mm": ..., "tip_pointer": [...], ...}``,
 which ``navapp track REC --registration registration.json`` reads. The output file is
-written only when the whole chain succeeded, so a failed session leaves a previous
+written only when the whole chain succeeded, so a failed digitization leaves a previous
 registration in place.
 """
 
@@ -19,13 +19,15 @@ import numpy as np
 
 from navapp.anatomy.digitize import (
     COIL,
-    SessionError,
-    load_session,
+    DigitizationLogError,
+    load_digitization_log,
     poses_from_jsonl,
     poses_from_results,
-    register_session,
+    register_digitization,
 )
+from navapp.config import RigError
 from navapp.jsonio import read_json
+from navapp.navigation import RegistrationFileError
 
 DIGITIZATION_KINDS = ("pivot", "fiducial", "scalp")
 
@@ -33,13 +35,15 @@ DIGITIZATION_KINDS = ("pivot", "fiducial", "scalp")
 def _tip_from(path: str) -> np.ndarray:
     """``tip_pointer`` of an earlier registration file (a pointer calibrated before)."""
     p = Path(path)
-    data = read_json(p, SessionError)
+    data = read_json(p, RegistrationFileError)
     try:
         tip = np.asarray(data["tip_pointer"], dtype=float)
     except (KeyError, TypeError, ValueError):
-        raise SessionError(f"{p}: tip_pointer: expected [x, y, z] in metres") from None
+        raise RegistrationFileError(f"{p}: tip_pointer: expected [x, y, z] in metres") from None
     if tip.shape != (3,) or not np.all(np.isfinite(tip)):
-        raise SessionError(f"{p}: tip_pointer: expected 3 finite numbers, got shape {tip.shape}")
+        raise RegistrationFileError(
+            f"{p}: tip_pointer: expected 3 finite numbers, got shape {tip.shape}"
+        )
     return tip
 
 
@@ -52,14 +56,14 @@ def _cmd_register(args: argparse.Namespace) -> int:
 
     check_writable(args.out)  # before the tracking, not after
     rec = Recording.open(args.rec)
-    steps = load_session(args.session or Path(args.rec) / "session.json")
+    steps = load_digitization_log(args.session or Path(args.rec) / "session.json")
     tool = args.pointer
     if tool == "auto":
         tool = "pointer" if "pointer" in rec.rig.bodies else COIL
         if tool == COIL:
             print("rig.json has no 'pointer' body: digitizing with the coil's centre")
     if tool not in rec.rig.bodies:
-        raise SessionError(
+        raise RigError(
             f"{Path(args.rec) / 'rig.json'}: bodies: no {tool!r} "
             f"(bodies: {', '.join(rec.rig.bodies)})"
         )
@@ -71,12 +75,14 @@ def _cmd_register(args: argparse.Namespace) -> int:
         wanted = {f for s in steps if s.kind in DIGITIZATION_KINDS for f in s.frames}
         sub = replace(rec, frames=[fr for fr in rec.frames if fr.index in wanted])
         if not sub.frames:
-            raise SessionError(f"{args.rec}: no recorded frame lies in a digitization step")
+            raise DigitizationLogError(f"{args.rec}: no recorded frame lies in a digitization step")
         rig = prepare_rig(args.rec, args.detector)
         poses = poses_from_results(iter_track(sub, rig, detector=args.detector))
     t1 = time.perf_counter()
     anatomy = Anatomy.load_template()
-    result = register_session(poses, steps, anatomy, tool=tool, scaling=args.scaling, tip_tool=tip)
+    result = register_digitization(
+        poses, steps, anatomy, tool=tool, scaling=args.scaling, tip_tool=tip
+    )
     t2 = time.perf_counter()
     result.write(args.out)
     for line in result.summary_lines():
@@ -90,9 +96,7 @@ def _cmd_register(args: argparse.Namespace) -> int:
 
 def add_register_parser(sub: argparse._SubParsersAction) -> None:
     """``navapp register``: one call in ``cli.build_parser``."""
-    r = sub.add_parser(
-        "register", help="register the template brain from a recorded digitization session"
-    )
+    r = sub.add_parser("register", help="register the template brain from a recorded digitization")
     r.add_argument("rec", help="recording folder with session.json (pivot, fiducials, scalp)")
     r.add_argument("--out", required=True, help='output JSON {"T_head_mri": 4x4, ...}')
     r.add_argument(
@@ -107,7 +111,7 @@ def add_register_parser(sub: argparse._SubParsersAction) -> None:
         help="body that digitizes: a stylus body of rig.json, or 'coil' for the coil's "
         "centre (default: 'pointer' if rig.json has it, else the coil)",
     )
-    r.add_argument("--session", help="step log (default: REC/session.json)")
+    r.add_argument("--session", help="digitization log (default: REC/session.json)")
     r.add_argument("--poses", help="use this `navapp track` output instead of tracking")
     r.add_argument(
         "--tip-from", help="take tip_pointer from an earlier registration file (no pivot)"

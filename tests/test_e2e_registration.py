@@ -20,13 +20,13 @@ import trimesh
 from navapp.anatomy import Anatomy
 from navapp.anatomy.digitize import (
     DigitizationError,
-    SessionError,
-    SessionStep,
+    DigitizationLogError,
+    DigitizationStep,
     digitize_fiducial,
-    load_session,
-    parse_session,
+    load_digitization_log,
+    parse_digitization_log,
     poses_from_jsonl,
-    register_session,
+    register_digitization,
 )
 from navapp.cli import main
 from navapp.geometry import inv_T, make_T, so3_exp, transform_points
@@ -74,7 +74,7 @@ def full_scene() -> SimScene:
 @pytest.fixture(scope="module")
 def rec(tmp_path_factory, scene):
     path = tmp_path_factory.mktemp("e2e") / "rec"
-    simulate(path, SHORT, scene.session_frames + COIL_FRAMES, 3, image_scale=0.5)
+    simulate(path, SHORT, scene.digitization_frames + COIL_FRAMES, 3, image_scale=0.5)
     return path
 
 
@@ -102,7 +102,7 @@ def truth_poses(scene: SimScene, rot_deg: float = 0.1, trans_m: float = 0.2e-3, 
     """The scene's poses over the session, each perturbed like a tracked pose."""
     rng = np.random.default_rng(seed)
     table = {}
-    for f in range(scene.session_frames):
+    for f in range(scene.digitization_frames):
         table[f] = {
             k: T
             @ make_T(
@@ -118,10 +118,12 @@ def truth_poses(scene: SimScene, rot_deg: float = 0.1, trans_m: float = 0.2e-3, 
 
 
 def test_recording_has_the_session_log_and_the_truth(rec, scene):
-    steps = load_session(rec / "session.json")
+    steps = load_digitization_log(rec / "session.json")
     assert [s.kind for s in steps] == ["pivot", "fiducial", "fiducial", "fiducial", "scalp", "coil"]
     assert [s.name for s in steps[1:4]] == ["nasion", "lpa", "rpa"]
-    assert steps[0].divot == "world" and steps[-1].last == scene.session_frames + COIL_FRAMES - 1
+    assert (
+        steps[0].divot == "world" and steps[-1].last == scene.digitization_frames + COIL_FRAMES - 1
+    )
     assert all(a.last < b.first for a, b in itertools.pairwise(steps))
     reg = json.loads((rec / "truth" / "registration.json").read_text())
     T = np.array(reg["T_head_mri_true"])
@@ -136,7 +138,7 @@ def test_recording_has_the_session_log_and_the_truth(rec, scene):
 
 
 def test_scripted_tip_touches_the_fiducials_and_sweeps_the_skin(scene):
-    steps = scene.session_steps(scene.session_frames)
+    steps = scene.digitization_steps(scene.digitization_frames)
     tip = scene.pointer_tip
     for st in (s for s in steps if s.kind == "fiducial"):
         hold = range(st.first + SHORT.digitization.early_press_frames, st.last + 1)
@@ -155,7 +157,7 @@ def test_scripted_tip_touches_the_fiducials_and_sweeps_the_skin(scene):
 
 
 def test_pivot_swings_about_a_fixed_tip(scene):
-    st = scene.session_steps(scene.session_frames)[0]
+    st = scene.digitization_steps(scene.digitization_frames)[0]
     T = np.array([scene.state(f).T_world_body["pointer"] for f in st.frames])
     tips = np.einsum("nij,j->ni", T[:, :3, :3], scene.pointer_tip) + T[:, :3, 3]
     np.testing.assert_allclose(tips, np.broadcast_to(tips[0], tips.shape), atol=1e-9)
@@ -165,7 +167,7 @@ def test_pivot_swings_about_a_fixed_tip(scene):
 
 def test_script_does_not_depend_on_the_image_size(scene):
     with SimScene(SHORT, 3, image_scale=0.5) as other:
-        for f in (5, 40, scene.session_frames - 5):
+        for f in (5, 40, scene.digitization_frames - 5):
             np.testing.assert_allclose(
                 other.state(f).T_world_body["pointer"], scene.state(f).T_world_body["pointer"]
             )
@@ -189,7 +191,7 @@ def test_register_then_track_against_truth(rec, registered, tracked, anatomy):
     assert err.mean() < 1.0 and err.max() < 2.0
     assert 0.0 < reg["icp_rms_mm"] < 1.0 and reg["n_scalp_points"] >= 15
 
-    coil = load_session(rec / "session.json")[-1]
+    coil = load_digitization_log(rec / "session.json")[-1]
     true_hc = {}
     for line in (rec / "truth" / "poses.jsonl").read_text().splitlines():
         d = json.loads(line)
@@ -210,9 +212,9 @@ def test_register_then_track_against_truth(rec, registered, tracked, anatomy):
 
 def test_pointer_never_seen_while_pivoting_keeps_the_registration(rec, tracked, tmp_path, capsys):
     """The pivot step logged over frames where the pointer lies out of view."""
-    steps = load_session(rec / "session.json")
+    steps = load_digitization_log(rec / "session.json")
     coil = steps[-1]
-    bad = [SessionStep("pivot", "pivot", coil.first, coil.last), *steps[1:]]
+    bad = [DigitizationStep("pivot", "pivot", coil.first, coil.last), *steps[1:]]
     session = tmp_path / "session.json"
     session.write_text(json.dumps({"steps": [s.to_json() for s in bad]}))
     out = tmp_path / "registration.json"
@@ -262,8 +264,8 @@ def test_workflow_recovers_the_true_registration(full_scene, anatomy, scaling):
     """Tracking-sized noise (0.1 deg, 0.2 mm a pose): within 1 mm everywhere on the cortex
     (noise-free, 0.08 mm: the template's fiducials float 2 mm off its scalp)."""
     sc = full_scene
-    steps = sc.session_steps(sc.session_frames)
-    res = register_session(truth_poses(sc), steps, anatomy, scaling=scaling)
+    steps = sc.digitization_steps(sc.digitization_frames)
+    res = register_digitization(truth_poses(sc), steps, anatomy, scaling=scaling)
     assert np.linalg.norm(res.tip_tool - sc.pointer_tip) < 0.3e-3
     spec = sc.params.digitization
     hold, early = spec.hold_frames, spec.early_press_frames
@@ -284,8 +286,8 @@ def test_workflow_recovers_the_true_registration(full_scene, anatomy, scaling):
 
 def test_rigid_registration_cannot_absorb_the_head_scale(full_scene, anatomy):
     sc = full_scene
-    steps = sc.session_steps(sc.session_frames)
-    res = register_session(truth_poses(sc), steps, anatomy, scaling="none")
+    steps = sc.digitization_steps(sc.digitization_frames)
+    res = register_digitization(truth_poses(sc), steps, anatomy, scaling="none")
     assert cortex_error_mm(anatomy, res.T_head_mri, sc.T_head_mri_true).mean() > 1.5
 
 
@@ -295,8 +297,8 @@ def test_coil_centre_as_the_pointer(full_scene, anatomy):
     poses = truth_poses(sc)
     tip = make_T(np.eye(3), sc.pointer_tip)
     coil = {f: {"head": r["head"], "coil": r["pointer"] @ tip} for f, r in poses.items()}
-    steps = sc.session_steps(sc.session_frames)
-    res = register_session(coil, steps, anatomy, tool="coil")
+    steps = sc.digitization_steps(sc.digitization_frames)
+    res = register_digitization(coil, steps, anatomy, tool="coil")
     assert res.pivot is None and np.allclose(res.tip_tool, 0)
     err = cortex_error_mm(anatomy, res.T_head_mri, sc.T_head_mri_true)
     assert err.mean() < 0.6 and err.max() < 1.0
@@ -306,7 +308,7 @@ def test_coil_centre_as_the_pointer(full_scene, anatomy):
 def test_divot_on_the_head(scene, anatomy):
     """A divot fixed to the head: solved in the head frame; as a world divot it fails."""
     poses = truth_poses(scene)
-    steps = scene.session_steps(scene.session_frames)
+    steps = scene.digitization_steps(scene.digitization_frames)
     pivot = steps[0]
     rest = scene.T_world_head_rest
     for i, f in enumerate(pivot.frames):  # the head turns 6 deg; the divot moves with it
@@ -315,14 +317,14 @@ def test_divot_on_the_head(scene, anatomy):
         r["pointer"] = moved @ inv_T(rest) @ r["pointer"]
         r["head"] = moved
     head_steps = [replace(pivot, divot="head"), *steps[1:]]
-    res = register_session(poses, head_steps, anatomy)
+    res = register_digitization(poses, head_steps, anatomy)
     assert np.linalg.norm(res.tip_tool - scene.pointer_tip) < 0.3e-3
     with pytest.raises(DigitizationError, match=r"pivot step 'pivot' \(frames 0-19\): pivot RMS"):
-        register_session(poses, steps, anatomy)
+        register_digitization(poses, steps, anatomy)
 
 
 def test_errors_name_the_step(scene, anatomy):
-    steps = scene.session_steps(scene.session_frames)
+    steps = scene.digitization_steps(scene.digitization_frames)
     pivot, nasion = steps[0], steps[1]
     poses = truth_poses(scene)
 
@@ -334,29 +336,29 @@ def test_errors_name_the_step(scene, anatomy):
 
     never = without(poses, set(pivot.frames))
     with pytest.raises(DigitizationError, match=r"pivot step 'pivot' \(frames 0-19\).*0 of 20"):
-        register_session(never, steps, anatomy)
+        register_digitization(never, steps, anatomy)
     rarely = without(poses, set(pivot.frames[3:]))
     with pytest.raises(DigitizationError, match=r"tracked in 3 of 20 frames, need at least 10"):
-        register_session(rarely, steps, anatomy)
+        register_digitization(rarely, steps, anatomy)
     with pytest.raises(DigitizationError, match=r"fiducial step 'nasion'"):
-        register_session(without(poses, set(nasion.frames)), steps, anatomy)
+        register_digitization(without(poses, set(nasion.frames)), steps, anatomy)
     no_head = without(poses, set(steps[4].frames), "head")
     with pytest.raises(DigitizationError, match=r"scalp step 'scalp'.*0 scalp points"):
-        register_session(no_head, steps, anatomy)
+        register_digitization(no_head, steps, anatomy)
     with pytest.raises(DigitizationError, match="no pivot step"):
-        register_session(poses, steps[1:], anatomy)
+        register_digitization(poses, steps[1:], anatomy)
     with pytest.raises(DigitizationError, match="need at least 3"):
-        register_session(poses, [s for s in steps if s.name != "rpa"], anatomy)
+        register_digitization(poses, [s for s in steps if s.name != "rpa"], anatomy)
     # A redo of the pivot that fails falls back to the earlier one, with a warning.
-    n = scene.session_frames
-    redo = SessionStep("pivot", "pivot again", n, n + 9)  # frames nobody tracked
-    res = register_session(poses, [*steps, redo], anatomy)
+    n = scene.digitization_frames
+    redo = DigitizationStep("pivot", "pivot again", n, n + 9)  # frames nobody tracked
+    res = register_digitization(poses, [*steps, redo], anatomy)
     assert any("ignored" in w and "pivot again" in w for w in res.warnings)
     assert np.linalg.norm(res.tip_tool - scene.pointer_tip) < 0.3e-3
 
 
 def test_fiducial_averages_the_still_frames_only():
-    step = SessionStep("fiducial", "nasion", 0, 12)
+    step = DigitizationStep("fiducial", "nasion", 0, 12)
     rng = np.random.default_rng(0)
     T_world_head = make_T(so3_exp([0.1, -0.2, 0.3]), [0.1, 0.0, 1.2])
     tip = np.array([0.0, 0.0, 0.13])
@@ -373,8 +375,8 @@ def test_fiducial_averages_the_still_frames_only():
 
 
 def test_session_log_validation():
-    ok = parse_session({"steps": [{"kind": "scalp", "frames": [3, 9]}]})
-    assert ok == (SessionStep("scalp", "scalp", 3, 9),)
+    ok = parse_digitization_log({"steps": [{"kind": "scalp", "frames": [3, 9]}]})
+    assert ok == (DigitizationStep("scalp", "scalp", 3, 9),)
     bad = [
         ({"step": []}, "list 'steps'"),
         ({"steps": [{"kind": "wave", "frames": [0, 1]}]}, r"steps\[0\].kind"),
@@ -382,8 +384,8 @@ def test_session_log_validation():
         ({"steps": [{"kind": "pivot", "frames": [0, 9], "divot": "table"}]}, "divot"),
     ]
     for data, msg in bad:
-        with pytest.raises(SessionError, match=msg):
-            parse_session(data, "s.json")
+        with pytest.raises(DigitizationLogError, match=msg):
+            parse_digitization_log(data, "s.json")
 
 
 def test_poses_from_a_track_output(tracked):

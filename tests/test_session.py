@@ -28,7 +28,7 @@ from navapp.session import (
     PULSE_COLUMNS,
     TARGET_COLUMNS,
     TORN,
-    Registration,
+    AcceptedRegistration,
     Session,
     TargetImportError,
     decode_record,
@@ -71,7 +71,7 @@ def fill(s: Session, pulses: int = 5) -> None:
     s.target_renamed("t2", "left DLPFC")
     s.target_deleted("t3", "t1")
     s.target_activated("t2")
-    s.registration_set(Registration(np.diag([1.0, 1.0, 1.0, 1.0]) * 1.0, 1.5, "test", {}))
+    s.registration_set(AcceptedRegistration(np.diag([1.0, 1.0, 1.0, 1.0]) * 1.0, 1.5, "test", {}))
     for i in range(pulses):
         s.pulse(event(i, s.state.targets["t2"]))
 

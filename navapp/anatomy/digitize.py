@@ -1,12 +1,14 @@
-"""Registration from a digitization session: pivot, fiducials, scalp sweep -> ``T_head_mri``.
+"""Registration from a digitization: pivot, fiducials, scalp sweep -> ``T_head_mri``.
 
-Why a module of its own: a live session (button presses) and a recording (its
-``session.json``) run the same steps and must give the same answers and the same
-errors. Pure: tracked poses per frame and the operator's step log in, a result out.
-Nothing is set anywhere until the whole chain has succeeded, so a step that fails
-(a pointer never seen while pivoting) loses nothing the session already had.
+A digitization is the pointer (or coil) work before navigation; its steps are logged in a
+recording's ``session.json`` (the file keeps that name; it is not the clinical session of
+``navapp.session``). Why a module of its own: the app (button presses) and a recording
+run the same steps and must give the same answers and the same errors. Pure: tracked
+poses per frame and the operator's digitization log in, a result out. Nothing is set
+anywhere until the whole chain has succeeded, so a step that fails (a pointer never seen
+while pivoting) loses nothing the app already had.
 
-The step log, ``session.json`` at a recording's root (operator input, not truth)::
+The digitization log, ``session.json`` at a recording's root (operator input, not truth)::
 
     {"steps": [{"kind": "pivot", "name": "pivot", "frames": [0, 89], "divot": "world"},
                {"kind": "fiducial", "name": "nasion", "frames": [113, 135]},
@@ -54,8 +56,8 @@ MAX_SCALP_POINTS = 300  # ICP cost grows with the points; more than this adds no
 PoseTable = Mapping[int, Mapping[str, np.ndarray | None]]
 
 
-class SessionError(UserError):
-    """A step log that cannot be used; the message names the file and the field."""
+class DigitizationLogError(UserError):
+    """A digitization log that cannot be used; the message names the file and the field."""
 
 
 class DigitizationError(RegistrationError):
@@ -63,7 +65,7 @@ class DigitizationError(RegistrationError):
 
 
 @dataclass(frozen=True)
-class SessionStep:
+class DigitizationStep:
     """One logged operator step over frames ``first``..``last`` (inclusive)."""
 
     kind: str
@@ -87,44 +89,48 @@ class SessionStep:
         return d
 
 
-def parse_session(data: object, source: str = "session.json") -> tuple[SessionStep, ...]:
+def parse_digitization_log(
+    data: object, source: str = "session.json"
+) -> tuple[DigitizationStep, ...]:
     """Steps from the JSON form; errors name the field, e.g. ``steps[2].frames``."""
     if not isinstance(data, Mapping) or not isinstance(data.get("steps"), list):
-        raise SessionError(f"{source}: expected an object with a list 'steps'")
+        raise DigitizationLogError(f"{source}: expected an object with a list 'steps'")
     steps = []
     for i, s in enumerate(data["steps"]):
         where = f"{source}: steps[{i}]"
         if not isinstance(s, Mapping):
-            raise SessionError(f"{where}: expected an object")
+            raise DigitizationLogError(f"{where}: expected an object")
         kind = s.get("kind")
         if kind not in STEP_KINDS:
-            raise SessionError(
+            raise DigitizationLogError(
                 f"{where}.kind: expected one of {', '.join(STEP_KINDS)}, got {kind!r}"
             )
         name = s.get("name", kind)
         if not isinstance(name, str) or not name:
-            raise SessionError(f"{where}.name: expected a non-empty string")
+            raise DigitizationLogError(f"{where}.name: expected a non-empty string")
         fr = s.get("frames")
         if (
             not isinstance(fr, list)
             or len(fr) != 2
             or not all(isinstance(x, int) and not isinstance(x, bool) for x in fr)
         ):
-            raise SessionError(f"{where}.frames: expected [first, last] frame numbers, got {fr!r}")
+            raise DigitizationLogError(
+                f"{where}.frames: expected [first, last] frame numbers, got {fr!r}"
+            )
         if fr[0] < 0 or fr[1] < fr[0]:
-            raise SessionError(f"{where}.frames: expected 0 <= first <= last, got {fr}")
+            raise DigitizationLogError(f"{where}.frames: expected 0 <= first <= last, got {fr}")
         divot = s.get("divot", "world" if kind == "pivot" else None)
         if kind == "pivot" and divot not in DIVOTS:
-            raise SessionError(f"{where}.divot: expected 'world' or 'head', got {divot!r}")
-        steps.append(SessionStep(kind, name, fr[0], fr[1], divot if kind == "pivot" else None))
+            raise DigitizationLogError(f"{where}.divot: expected 'world' or 'head', got {divot!r}")
+        steps.append(DigitizationStep(kind, name, fr[0], fr[1], divot if kind == "pivot" else None))
     return tuple(steps)
 
 
-def load_session(path: str | Path) -> tuple[SessionStep, ...]:
-    return parse_session(read_json(path, SessionError), str(path))
+def load_digitization_log(path: str | Path) -> tuple[DigitizationStep, ...]:
+    return parse_digitization_log(read_json(path, DigitizationLogError), str(path))
 
 
-def session_to_json(steps: Sequence[SessionStep]) -> dict:
+def digitization_log_to_json(steps: Sequence[DigitizationStep]) -> dict:
     return {"steps": [s.to_json() for s in steps]}
 
 
@@ -146,7 +152,7 @@ def poses_from_jsonl(path: str | Path) -> dict[int, dict[str, np.ndarray | None]
     try:
         lines = path.read_text().splitlines()
     except OSError as e:
-        raise SessionError(f"{path}: cannot read ({e.strerror})") from None
+        raise DigitizationLogError(f"{path}: cannot read ({e.strerror})") from None
     for i, line in enumerate(lines, 1):
         if not line.strip():
             continue
@@ -154,7 +160,9 @@ def poses_from_jsonl(path: str | Path) -> dict[int, dict[str, np.ndarray | None]
             d = json.loads(line)
             frame = int(d["frame"])
         except (json.JSONDecodeError, KeyError, TypeError, ValueError):
-            raise SessionError(f"{path}: line {i}: expected a JSON object with 'frame'") from None
+            raise DigitizationLogError(
+                f"{path}: line {i}: expected a JSON object with 'frame'"
+            ) from None
         row = {}
         for k, v in d.items():
             if k.startswith("T_world_") and not k.endswith("_raw"):
@@ -164,7 +172,7 @@ def poses_from_jsonl(path: str | Path) -> dict[int, dict[str, np.ndarray | None]
 
 
 def _tool_poses(
-    poses: PoseTable, step: SessionStep, tool: str, in_head: bool
+    poses: PoseTable, step: DigitizationStep, tool: str, in_head: bool
 ) -> tuple[list[int], np.ndarray]:
     """Frames of the step where the tool (and the head, if needed) is tracked, and its poses
     (``T_head_tool`` or ``T_world_tool``), (n, 4, 4)."""
@@ -186,7 +194,7 @@ def _tool_poses(
     return frames, np.array(out).reshape(-1, 4, 4)
 
 
-def _not_seen(step: SessionStep, tool: str, n: int, need: int, in_head: bool) -> str:
+def _not_seen(step: DigitizationStep, tool: str, n: int, need: int, in_head: bool) -> str:
     what = f"the {tool!r} body" + (" and the head" if in_head else "")
     seen = step.last - step.first + 1
     return (
@@ -202,7 +210,7 @@ def _not_seen(step: SessionStep, tool: str, n: int, need: int, in_head: bool) ->
 class PivotCalibration:
     """Tip of the tool in its own frame from one pivot step."""
 
-    step: SessionStep
+    step: DigitizationStep
     tip_tool: np.ndarray  # (3,) m
     pivot_point: np.ndarray  # (3,) m, in the divot's frame (world or head)
     rms_mm: float
@@ -212,7 +220,7 @@ class PivotCalibration:
 
 def calibrate_pivot(
     poses: PoseTable,
-    step: SessionStep,
+    step: DigitizationStep,
     tool: str = "pointer",
     *,
     min_frames: int = 10,
@@ -255,7 +263,7 @@ def calibrate_pivot(
 class DigitizedPoint:
     """A landmark touched with the tool: the tip in the head frame over the still frames."""
 
-    step: SessionStep
+    step: DigitizationStep
     point_head: np.ndarray  # (3,) m
     frames_used: int
     frames_tracked: int
@@ -264,7 +272,7 @@ class DigitizedPoint:
 
 def digitize_fiducial(
     poses: PoseTable,
-    step: SessionStep,
+    step: DigitizationStep,
     tool: str,
     tip_tool: np.ndarray,
     *,
@@ -294,7 +302,7 @@ def digitize_fiducial(
 
 
 def scalp_points(
-    poses: PoseTable, steps: Sequence[SessionStep], tool: str, tip_tool: np.ndarray
+    poses: PoseTable, steps: Sequence[DigitizationStep], tool: str, tip_tool: np.ndarray
 ) -> np.ndarray:
     """Tip (head frame) in every frame of the scalp steps where tool and head are tracked."""
     pts = []
@@ -309,8 +317,8 @@ def scalp_points(
 
 
 @dataclass(frozen=True, eq=False)
-class SessionRegistration:
-    """Everything a registration session produced; ``to_json`` is the registration file."""
+class DigitizationResult:
+    """Everything a digitization produced; ``to_json`` is the registration file."""
 
     T_head_mri: np.ndarray
     scaling: Scaling
@@ -382,7 +390,7 @@ class SessionRegistration:
         return out
 
 
-def _landmark_mri(anatomy: Anatomy, step: SessionStep) -> tuple[str, np.ndarray]:
+def _landmark_mri(anatomy: Anatomy, step: DigitizationStep) -> tuple[str, np.ndarray]:
     key = step.name.lower()
     if key in anatomy.fiducials_mri:
         return key, anatomy.fiducials_mri[key]
@@ -396,13 +404,13 @@ def _landmark_mri(anatomy: Anatomy, step: SessionStep) -> tuple[str, np.ndarray]
 
 
 def _tool_tip(
-    poses: PoseTable, steps: Sequence[SessionStep], tool: str, warnings: list[str]
+    poses: PoseTable, steps: Sequence[DigitizationStep], tool: str, warnings: list[str]
 ) -> PivotCalibration:
     """The latest pivot step that works; a failed redo falls back to an earlier one."""
     pivots = [s for s in steps if s.kind == "pivot"]
     if not pivots:
         raise DigitizationError(
-            f"the session has no pivot step: the tip of {tool!r} is unknown (pivot it, "
+            f"the digitization has no pivot step: the tip of {tool!r} is unknown (pivot it, "
             "give the tip of an earlier calibration, or digitize with the coil)"
         )
     errors = []
@@ -417,17 +425,17 @@ def _tool_tip(
     raise DigitizationError(errors[0])
 
 
-def register_session(
+def register_digitization(
     poses: PoseTable,
-    steps: Sequence[SessionStep],
+    steps: Sequence[DigitizationStep],
     anatomy: Anatomy,
     *,
     tool: str = "pointer",
     scaling: Scaling = "isotropic",
     tip_tool: np.ndarray | None = None,
     landmark_weight: float = 0.3,
-) -> SessionRegistration:
-    """``T_head_mri`` from a session: tip (pivot), fiducials, then ICP on the scalp points.
+) -> DigitizationResult:
+    """``T_head_mri`` from a digitization: tip (pivot), fiducials, then ICP on the scalp points.
 
     ``tool="coil"`` digitizes with the coil's centre (no pivot). ``tip_tool`` skips the
     pivot with a tip from an earlier calibration. With ``scaling="anisotropic"`` the
@@ -456,7 +464,7 @@ def register_session(
     missing = [k for k in FIDUCIALS if k not in digitized]
     if len(digitized) < 3:
         raise DigitizationError(
-            f"the session digitized {len(digitized)} landmarks, need at least 3 "
+            f"the digitization has {len(digitized)} landmarks, need at least 3 "
             f"(missing fiducial steps: {', '.join(missing)})"
         )
     fid_head = {k: v.point_head for k, v in digitized.items()}
@@ -499,7 +507,7 @@ def register_session(
         k: float(np.linalg.norm(moved[i] - fid_head[k]) * 1000.0) for i, k in enumerate(names)
     }
     scale = np.linalg.norm(T[:3, :3], axis=0)
-    return SessionRegistration(
+    return DigitizationResult(
         T,
         scaling,
         scale,

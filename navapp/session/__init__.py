@@ -32,9 +32,9 @@ from navapp.session.records import (
     encode_record,
 )
 from navapp.session.state import (
+    AcceptedRegistration,
     PendingTarget,
     PulseRecord,
-    Registration,
     SessionState,
     Undoable,
     replay,
@@ -49,9 +49,9 @@ __all__ = [
     "PULSE_COLUMNS",
     "TARGET_COLUMNS",
     "TORN",
+    "AcceptedRegistration",
     "PendingTarget",
     "PulseRecord",
-    "Registration",
     "Session",
     "SessionError",
     "SessionState",

@@ -43,9 +43,9 @@ from navapp.session.records import (
     records_text,
 )
 from navapp.session.state import (
+    AcceptedRegistration,
     PendingTarget,
     PulseRecord,
-    Registration,
     SessionState,
     Undoable,
     replay,
@@ -282,7 +282,7 @@ class Session:
         self._append("undo", {"undoes": u.seq, "kind": u.kind, "id": u.tid} | u.restore | extra)
         return u
 
-    def registration_set(self, reg: Registration) -> None:
+    def registration_set(self, reg: AcceptedRegistration) -> None:
         self._append("registration", reg.to_json())
 
     def pulse(self, event: StimulationEvent) -> PulseRecord:

@@ -21,7 +21,7 @@ UNDO_DEPTH = 20  # undoable changes kept (renames, deletes, thresholds edits)
 
 
 @dataclass(frozen=True)
-class Registration:
+class AcceptedRegistration:
     """The accepted ``T_head_mri`` with how it was obtained."""
 
     T_head_mri: np.ndarray
@@ -40,7 +40,7 @@ class Registration:
         }
 
     @classmethod
-    def from_json(cls, d: dict) -> Registration:
+    def from_json(cls, d: dict) -> AcceptedRegistration:
         T = np.asarray(d["T_head_mri"], float)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise ValueError(f"T_head_mri: expected a finite 4x4, got shape {T.shape}")
@@ -91,7 +91,7 @@ class SessionState:
 
     targets: dict[str, Target] = field(default_factory=dict)
     active_id: str | None = None
-    registration: Registration | None = None
+    registration: AcceptedRegistration | None = None
     pulses: list[PulseRecord] = field(default_factory=list)
     next_id: int = 1
     rig: dict | None = None
@@ -150,7 +150,7 @@ class SessionState:
         elif kind == "target_activated":
             self._activate(d.get("id"))
         elif kind == "registration":
-            self.registration = Registration.from_json(d)
+            self.registration = AcceptedRegistration.from_json(d)
             self.fiducials_head.update(self.registration.fiducials_head)
         elif kind == "pulse":
             ev = StimulationEvent.from_json(d["event"])

@@ -1,4 +1,4 @@
-"""The simulated operator's registration session: the pointer's pose as a function of time.
+"""The simulated operator's digitization: the pointer's pose as a function of time.
 
 Why a script: the end-to-end check of registration needs a pointer that does what an
 operator does (pivot in a divot, touch the fiducials, sweep the scalp), with poses that
@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from navapp.anatomy import Anatomy, IcpResult, refine_icp, register_fiducials
-from navapp.anatomy.digitize import SessionStep
+from navapp.anatomy.digitize import DigitizationStep
 from navapp.geometry import inv_T, make_T, so3_exp, so3_log, transform_points
 from navapp.sim.bodies import HeadModel
 from navapp.sim.motion import Sinusoids, slerp_unit, smootherstep, unit
@@ -198,7 +198,7 @@ class _Seg:
 
 
 class DigitizationScript:
-    """Pointer poses over the registration session, and the session's logged steps.
+    """Pointer poses over the digitization, and its logged steps.
 
     ``T_world_pointer(t)`` is the pose at time ``t`` (s); ``steps`` the operator's log
     (the coil step is added by the scene, which knows the recording's length);
@@ -272,19 +272,21 @@ class DigitizationScript:
         segs, steps = [], []
         f = spec.pivot_frames
         segs.append(_Seg("pivot", 0, f))
-        steps.append(SessionStep("pivot", "pivot", 0, f - 1, divot=spec.divot))
+        steps.append(DigitizationStep("pivot", "pivot", 0, f - 1, divot=spec.divot))
         for i, name in enumerate(spec.fiducials):
             segs.append(_Seg("move", f, f + spec.move_frames))
             f += spec.move_frames
             segs.append(_Seg("hold", f, f + spec.hold_frames, i))
             steps.append(
-                SessionStep("fiducial", name, f - spec.early_press_frames, f + spec.hold_frames - 1)
+                DigitizationStep(
+                    "fiducial", name, f - spec.early_press_frames, f + spec.hold_frames - 1
+                )
             )
             f += spec.hold_frames
         segs.append(_Seg("move", f, f + spec.move_frames))
         f += spec.move_frames
         segs.append(_Seg("sweep", f, f + spec.sweep_frames))
-        steps.append(SessionStep("scalp", "scalp", f, f + spec.sweep_frames - 1))
+        steps.append(DigitizationStep("scalp", "scalp", f, f + spec.sweep_frames - 1))
         f += spec.sweep_frames
         self.segments = segs
         self.steps = steps

@@ -72,11 +72,11 @@ class PointerSpec:
 
 @dataclass(frozen=True)
 class DigitizationSpec:
-    """The operator's scripted registration session before the coil is used (frames).
+    """The operator's scripted digitization before the coil is used (frames).
 
     Pivot calibration with the tip in a divot (fixed to the world, or to the head) while
     the stylus swings about two axes; the fiducials touched one by one, each held still;
-    a sweep of the tip over the upper head; then the coil session. ``fiducial_error_m``
+    a sweep of the tip over the upper head; then the coil is used. ``fiducial_error_m``
     is the operator's placement error on the skin (per fiducial, random along the skin);
     ``sweep_lifts`` moments where the tip leaves the skin by up to ``sweep_lift_m``
     (outliers a robust ICP must reject).
@@ -276,7 +276,7 @@ class SimParams:
     sensor: Sensor = field(default_factory=Sensor)
     motion: Motion = field(default_factory=Motion)
     events: Events = field(default_factory=Events)
-    pointer: PointerSpec | None = None  # a stylus body; with ``digitization``, a session
+    pointer: PointerSpec | None = None  # a stylus body; with ``digitization``, it digitizes
     digitization: DigitizationSpec | None = None
     coil_pivot: CoilPivotSpec | None = None  # the coil rocked on a divot instead of targets
     fps: float = 30.0
@@ -337,7 +337,7 @@ HARD_CAMERAS = (
 )
 
 # The template scalp as the head, placed by a known similarity transform (T_head_mri_true
-# in the truth): the registration session has something to recover.
+# in the truth): the digitization has something to recover.
 REGISTRATION_HEAD = HeadSpec(
     mesh_path=str(TEMPLATE_DIR / "scalp.ply"),
     landmarks_path=str(TEMPLATE_DIR / "landmarks.json"),

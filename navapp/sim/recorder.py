@@ -1,10 +1,10 @@
-"""Write a synthetic session as a recording folder, with its ground truth under ``truth/``.
+"""Write a synthetic scene as a recording folder, with its ground truth under ``truth/``.
 
 Layout (docs/design.md): ``rig.json`` (what a tracker may know: no extrinsics for
 ``noextrinsics``), ``frames.csv``, ``<camera>/<frame>.jpg``, and
 ``truth/rig.json`` (the true rig), ``truth/poses.jsonl``, ``truth/visibility.jsonl``,
 ``truth/scene.json``. A scene with a scripted digitization also writes ``session.json``
-(the operator's step log: input a tracker may read), ``truth/registration.json``
+(the operator's digitization log: input a tracker may read), ``truth/registration.json``
 (``T_head_mri_true``, the fiducials) and ``truth/pointer.json`` (``tip_pointer``). A
 coil pivot (``coilpivot``, ``coilhandle``) writes ``truth/coil_pivot.json``: the pivot point
 and the true coil frame in the frame rig.json declares (``truth/rig.json`` has the true one).
@@ -20,7 +20,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from navapp import atomicio
-from navapp.anatomy.digitize import session_to_json
+from navapp.anatomy.digitize import digitization_log_to_json
 from navapp.config import save_rig
 from navapp.geometry import as_list, inv_T, transform_points
 from navapp.recording import RecordingWriter
@@ -102,7 +102,7 @@ def _write(scene: SimScene, out_dir: Path, frames: int, image_scale: float, t0: 
         "params": asdict(scene.params),
     }
     if scene.script is not None:
-        info["session_frames"] = scene.session_frames
+        info["session_frames"] = scene.digitization_frames
     atomicio.write_text(truth_dir / "scene.json", json.dumps(info, indent=1))
     _write_registration_truth(scene, out_dir, frames)
     _write_coil_pivot_truth(scene, truth_dir)
@@ -143,5 +143,7 @@ def _write_registration_truth(scene: SimScene, out_dir: Path, frames: int) -> No
         ptr = {"body": "pointer", "tip_pointer": as_list(scene.pointer_tip), "tag_ids": tags}
         atomicio.write_text(truth_dir / "pointer.json", json.dumps(ptr, indent=1))
     if scene.script is not None:
-        steps = scene.session_steps(frames)
-        atomicio.write_text(out_dir / "session.json", json.dumps(session_to_json(steps), indent=1))
+        steps = scene.digitization_steps(frames)
+        atomicio.write_text(
+            out_dir / "session.json", json.dumps(digitization_log_to_json(steps), indent=1)
+        )

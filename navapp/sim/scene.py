@@ -5,8 +5,8 @@
 live demo (any frame, any order) and the tests (a handful of frames) both need.
 Bodies are generic (a name, mesh parts, tags, a pose as a function of time), so a
 pointer is one ``add_body`` call. A preset with a ``pointer`` gets a stylus body; with a
-``digitization`` as well, a scripted registration session (``navapp.sim.digitization``)
-runs before the coil is picked up, and ``session_steps`` is the operator's log of it. A
+``digitization`` as well, a scripted digitization (``navapp.sim.digitization``)
+runs before the coil is picked up, and ``digitization_steps`` is the operator's log of it. A
 preset with a ``coil_pivot`` rocks the coil on a divot instead, and declares the coil
 frame wrongly in ``rig_for_recording`` (``T_coil_declared``) for a calibration to correct.
 """
@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from navapp.anatomy.digitize import SessionStep
+from navapp.anatomy.digitize import DigitizationStep
 from navapp.coilmesh import MeshPart, figure8_coil
 from navapp.config import BodySpec, CameraModel, Rig, TagSpec
 from navapp.geometry import inv_T, look_at_T_world_cam, make_T, so3_exp
@@ -95,7 +95,7 @@ def camera_model(spec: CameraSpec, T_world_head_rest: Array) -> CameraModel:
 
 
 class SimScene:
-    """A simulated session: head and coil moving in front of calibrated webcams.
+    """A simulated scene: head and coil moving in front of calibrated webcams.
 
     ``image_scale`` shrinks every camera's image (same field of view) for quick tests.
     """
@@ -235,8 +235,8 @@ class SimScene:
     def _make_script(
         self, unscaled: SimParams, parts: list[MeshPart], tags: list[TagSpec], tip: Array
     ) -> DigitizationScript:
-        """The operator's session. The pose choice sees the unscaled preset's fields of view,
-        so a test at a smaller ``image_scale`` replays exactly the benchmark's session."""
+        """The operator's digitization. The pose choice sees the unscaled preset's fields of view,
+        so a test at a smaller ``image_scale`` replays exactly the benchmark's digitization."""
         views = [
             ViewCamera(
                 cam.T_world_cam,
@@ -267,23 +267,23 @@ class SimScene:
         return self.head.T_head_mesh.copy()
 
     @property
-    def session_frames(self) -> int:
-        """Frames the scripted digitization takes; the coil session starts there (0: none)."""
+    def digitization_frames(self) -> int:
+        """Frames the scripted digitization takes; the coil's part starts there (0: none)."""
         return 0 if self.script is None else self.script.coil_start_frame
 
-    def session_steps(self, frames: int) -> list[SessionStep]:
+    def digitization_steps(self, frames: int) -> list[DigitizationStep]:
         """The operator's log of a recording of ``frames`` frames: steps clipped to it."""
         if self.script is None:
             return []
         steps = list(self.script.steps)
         c0 = self.script.coil_start_frame
         if frames > c0:
-            steps.append(SessionStep("coil", "coil", c0, frames - 1))
+            steps.append(DigitizationStep("coil", "coil", c0, frames - 1))
         out = []
         for st in steps:
             if st.first < frames:
                 out.append(
-                    SessionStep(st.kind, st.name, st.first, min(st.last, frames - 1), st.divot)
+                    DigitizationStep(st.kind, st.name, st.first, min(st.last, frames - 1), st.divot)
                 )
         return out
 

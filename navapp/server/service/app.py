@@ -40,8 +40,8 @@ from navapp.server.service.errors import AppError, NotFoundError
 from navapp.server.service.latency import LatencyLog, LoopLag
 from navapp.server.service.mailbox import Broadcast, Mailbox
 from navapp.session import (
+    AcceptedRegistration,
     PendingTarget,
-    Registration,
     Session,
     SessionError,
     TargetImportError,
@@ -628,7 +628,7 @@ class NavApp:
 
     def set_registration(self, T_head_mri: np.ndarray, rms_mm: float | None, source: str) -> None:
         fids = dict(self.registration.fiducials_head)
-        self.session.registration_set(Registration(T_head_mri, rms_mm, source, fids))
+        self.session.registration_set(AcceptedRegistration(T_head_mri, rms_mm, source, fids))
         self.navigator.T_head_mri = np.asarray(T_head_mri, float)
         self.registration.accepted_rms_mm = rms_mm
         self.registration.source = source
