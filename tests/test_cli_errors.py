@@ -152,3 +152,30 @@ def test_a_real_process_prints_the_one_line_too(tmp_path: Path) -> None:
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert done.returncode == 2
     assert done.stderr == "error: /missing/p.jsonl: cannot write (folder /missing does not exist)\n"
+
+
+def test_register_mistakes_of_every_kind_are_one_line(capsys, tmp_path: Path) -> None:
+    """Errors of three modules (the digitization log, the rig, a registration file): each a
+    ``UserError``, each one line from ``cli.main``'s single handler."""
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    (rec / "rig.json").write_text(json.dumps(RIG_DICT))
+    (rec / "frames.csv").write_text("frame,timestamp_s\n0,0.0\n")
+    out = str(tmp_path / "reg.json")
+    assert one_error(capsys, ["register", str(rec), "--out", out]) == (
+        f"error: {rec / 'session.json'}: cannot read (No such file or directory)"
+    )
+    (rec / "session.json").write_text('{"steps": [{"kind": "pivot", "frames": [3, 1]}]}')
+    assert one_error(capsys, ["register", str(rec), "--out", out]) == (
+        f"error: {rec / 'session.json'}: steps[0].frames: expected 0 <= first <= last, got [3, 1]"
+    )
+    (rec / "session.json").write_text('{"steps": [{"kind": "pivot", "frames": [0, 9]}]}')
+    assert one_error(capsys, ["register", str(rec), "--out", out, "--pointer", "stylus"]) == (
+        f"error: {rec / 'rig.json'}: bodies: no 'stylus' (bodies: head, coil)"
+    )
+    earlier = tmp_path / "earlier.json"
+    earlier.write_text('{"tip_pointer": [0.1, 0.2]}')
+    argv = ["register", str(rec), "--out", out, "--tip-from", str(earlier)]
+    assert one_error(capsys, argv) == (
+        f"error: {earlier}: tip_pointer: expected 3 finite numbers, got shape (2,)"
+    )
