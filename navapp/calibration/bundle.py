@@ -476,6 +476,22 @@ def per_camera_body_poses(rig: Rig, detections: Iterable[FrameDetections]) -> tu
     return out, warnings
 
 
+def linked_pairs(
+    samples: Mapping[tuple[int, int], Sequence[np.ndarray]],
+) -> dict[tuple[int, int], tuple[np.ndarray, int]]:
+    """The pairs whose relative-pose samples agree in at least ``MIN_SHARED_VIEWS``:
+    ``(a, b)`` -> (robust mean ``T_a_b``, inliers), and ``(b, a)`` with its inverse. The
+    links of a co-visibility graph, of cameras (``spanning_tree``) or tags (``layout``)."""
+    edges: dict[tuple[int, int], tuple[np.ndarray, int]] = {}
+    for (a, b), Ts in samples.items():
+        if len(Ts) >= MIN_SHARED_VIEWS:
+            T_ab, n_in = robust_mean_pose(np.array(Ts))
+            if n_in >= MIN_SHARED_VIEWS:
+                edges[(a, b)] = (T_ab, n_in)
+                edges[(b, a)] = (inv_T(T_ab), n_in)
+    return edges
+
+
 def spanning_tree(
     rig: Rig, views: Views, require_all: bool = True
 ) -> tuple[list[np.ndarray | None], list[tuple[int, int]]]:
@@ -503,13 +519,7 @@ def spanning_tree(
                 f"{names[k]}: no tag of the rig was detected in any frame searched; "
                 "its pose cannot be estimated (does it see the head?)"
             )
-    edges: dict[tuple[int, int], tuple[np.ndarray, int]] = {}
-    for (a, b), Ts in samples.items():
-        if len(Ts) >= MIN_SHARED_VIEWS:
-            T_ab, n_in = robust_mean_pose(np.array(Ts))
-            if n_in >= MIN_SHARED_VIEWS:
-                edges[(a, b)] = (T_ab, n_in)
-                edges[(b, a)] = (inv_T(T_ab), n_in)
+    edges = linked_pairs(samples)
     T_0k: list[np.ndarray | None] = [np.eye(4)] + [None] * (C - 1)
     tree: list[tuple[int, int]] = []
     while True:  # Prim: add the best-supported link from the placed cameras to a new one

@@ -13,15 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from navapp.calibration.bundle import (
-    HUBER_PX,
-    ExtrinsicsError,
-    FrameDetections,
-    adjust_bundle,
-    build_bundle,
-    orthonormal,
-    per_camera_body_poses,
-)
+from navapp.calibration import bundle
+from navapp.calibration.bundle import HUBER_PX, ExtrinsicsError, FrameDetections
 from navapp.calibration.extrinsics import ExtrinsicsResult, solve_extrinsics
 from navapp.config import Rig
 from navapp.geometry import inv_T, rotation_angle_rad
@@ -137,10 +130,10 @@ def check_extrinsics(
         raise ExtrinsicsError("the rig has no camera poses to check (calibrate extrinsics first)")
     names = rig.camera_names
     now = solve_extrinsics(rig, detections, huber_px)
-    views, _ = per_camera_body_poses(rig, detections)
+    views, _ = bundle.per_camera_body_poses(rig, detections)
     T_rig = np.array([c.T_world_cam for c in rig.cameras])
-    T_wb, obs, keys = build_bundle(rig, views, list(T_rig), min_cams=min(2, len(names)))
-    adj = adjust_bundle(rig.cameras, T_rig, T_wb, obs, keys, huber_px, fix_cameras=True)
+    T_wb, obs, keys = bundle.build_bundle(rig, views, list(T_rig), min_cams=min(2, len(names)))
+    adj = bundle.adjust_bundle(rig.cameras, T_rig, T_wb, obs, keys, huber_px, fix_cameras=True)
     e2 = np.sum(adj.residuals**2, axis=-1)
     T_now = np.array([now.rig.camera(n).T_world_cam for n in names])
     sig_mm = np.array([now.sigma_mm[n] for n in names])
@@ -179,6 +172,6 @@ def check_extrinsics(
             )
         )
     updated = rig.with_camera_poses(
-        {n: orthonormal(A @ T_now[i]) for i, n in enumerate(names) if moved[i]}
+        {n: bundle.orthonormal(A @ T_now[i]) for i, n in enumerate(names) if moved[i]}
     )
     return ExtrinsicsCheck(out, now, updated)

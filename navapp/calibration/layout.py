@@ -45,6 +45,7 @@ from navapp.calibration.bundle import (
     FrameDetections,
     adjust_bundle,
     build_bundle,
+    linked_pairs,
     orthonormal,
     per_camera_body_poses,
     reindex_poses,
@@ -162,13 +163,7 @@ def _place_by_covisibility(
         for i, a in enumerate(ids):
             for b in ids[i + 1 :]:
                 samples.setdefault((a, b), []).append(inv_T(per_tag[a]) @ per_tag[b])
-    edges: dict[tuple[int, int], tuple[np.ndarray, int]] = {}
-    for (a, b), Ts in samples.items():
-        if len(Ts) >= MIN_SHARED_VIEWS:
-            T_ab, n_in = robust_mean_pose(np.array(Ts))
-            if n_in >= MIN_SHARED_VIEWS:
-                edges[(a, b)] = (T_ab, n_in)
-                edges[(b, a)] = (inv_T(T_ab), n_in)
+    edges = linked_pairs(samples)
     placed = {reference: np.eye(4)}
     while True:  # Prim: the best-supported link from a placed tag to a new one
         best = max(

@@ -31,14 +31,7 @@ from navapp.session.records import (
     encode_last,
     encode_record,
 )
-from navapp.session.state import (
-    AcceptedRegistration,
-    PendingTarget,
-    PulseRecord,
-    SessionState,
-    Undoable,
-    replay,
-)
+from navapp.session.state import AcceptedRegistration, PendingTarget, SessionState
 from navapp.session.targets_import import TargetImportError, read_targets_csv
 
 __all__ = [
@@ -51,12 +44,10 @@ __all__ = [
     "TORN",
     "AcceptedRegistration",
     "PendingTarget",
-    "PulseRecord",
     "Session",
     "SessionError",
     "SessionState",
     "TargetImportError",
-    "Undoable",
     "csv_text_cell",
     "csv_text_value",
     "decode_last",
@@ -67,7 +58,6 @@ __all__ = [
     "pulses_csv",
     "pulses_json",
     "read_targets_csv",
-    "replay",
     "targets_csv",
     "targets_json",
     "write_exports",
