@@ -9,7 +9,10 @@ test fails on
 - an import from the core or from the modules that only add files to it into the IO
   shell or the simulator (type-only imports count: the core does not name shell types);
 - an import of the simulator from anywhere but the few modules named in ``SIM_USERS``;
+- a part of navapp in no layer below (or a layer naming a module that is gone);
 - an error class that derives from ``ValueError`` but not from ``navapp.errors.UserError``.
+
+Importing ``navapp.a.b`` runs ``navapp/a/__init__.py`` first, so it is an edge to both.
 
 Imports under ``if TYPE_CHECKING:`` are never executed, so they make no cycle; they still
 say which layer knows which.
