@@ -30,6 +30,7 @@ from navapp.anatomy import Anatomy
 from navapp.cli import main
 from navapp.geometry import transform_points
 from navapp.sim import SimScene, simulate
+from navapp.targeting import stimulation_point
 
 
 def pct(x: np.ndarray) -> str:
@@ -41,7 +42,7 @@ def run(workdir: Path, coil_frames: int, seed: int, image_scale: float) -> None:
     t0 = time.perf_counter()
     if not (rec / "session.json").exists():
         with SimScene("registration", seed) as sc:
-            n = sc.session_frames + coil_frames
+            n = sc.digitization_frames + coil_frames
         simulate(rec, "registration", n, seed, image_scale=image_scale)
         print(f"rendered {n} frames in {time.perf_counter() - t0:.0f} s")
     else:
@@ -99,14 +100,14 @@ def run(workdir: Path, coil_frames: int, seed: int, image_scale: float) -> None:
         if d["stim_point_head"] is None:
             continue
         T_hc = np.array(d["T_head_coil"])
-        p_true = anatomy.stimulation_point(truth[f], T_true).point_head
+        p_true = stimulation_point(anatomy, truth[f], T_true).point_head
         p_est = np.array(d["stim_point_head"])
         err.append(np.linalg.norm(p_est - p_true))
         err_track.append(
-            np.linalg.norm(anatomy.stimulation_point(T_hc, T_true).point_head - p_true)
+            np.linalg.norm(stimulation_point(anatomy, T_hc, T_true).point_head - p_true)
         )
         err_reg.append(
-            np.linalg.norm(anatomy.stimulation_point(truth[f], T_est).point_head - p_true)
+            np.linalg.norm(stimulation_point(anatomy, truth[f], T_est).point_head - p_true)
         )
     err, err_track, err_reg = (np.array(e) * 1000 for e in (err, err_track, err_reg))
 

@@ -15,16 +15,14 @@ import cv2
 import numpy as np
 import pytest
 
+from navapp.calibration.bundle import ExtrinsicsError, FrameDetections
 from navapp.calibration.extrinsics import (
-    ExtrinsicsError,
     ExtrinsicsResult,
-    FrameDetections,
     detect_frame_set,
     estimate_extrinsics,
     solve_extrinsics,
     spread_frames,
 )
-from navapp.cameras.recording import FrameInfo, Recording, RecordingWriter
 from navapp.config import BodySpec, CameraModel, Rig, TagSpec, load_rig
 from navapp.geometry import (
     inv_T,
@@ -36,6 +34,7 @@ from navapp.geometry import (
     tag_corners_tag,
     transform_points,
 )
+from navapp.recording import FrameInfo, Recording, RecordingWriter
 from navapp.tracking.detect import TagDetection, make_detector
 from navapp.tracking.tracker import Tracker
 

@@ -11,20 +11,18 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from navapp.calibration.extrinsics import (
-    FrameDetections,
-    check_extrinsics,
-    collect_detections,
-)
+from navapp.calibration.bundle import FrameDetections
+from navapp.calibration.camera_check import check_extrinsics
+from navapp.calibration.extrinsics import collect_detections
 from navapp.calibration.layout import (
     LayoutError,
     coil_centre_from_pivot,
     layout_errors,
     learn_layout,
 )
-from navapp.cameras.recording import Recording, RecordingWriter
 from navapp.config import BodySpec, Rig, load_rig, save_rig
 from navapp.geometry import inv_T, make_T, rotation_angle_rad, so3_exp, transform_points
+from navapp.recording import Recording, RecordingWriter
 from navapp.tracking.tracker import Tracker
 from tests.test_extrinsics import body_poses, make_rig, relative_errors, synthesize
 

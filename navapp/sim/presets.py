@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass, field, replace
 
 from navapp.anatomy.model import TEMPLATE_DIR
+from navapp.coilmesh import CoilSpec
 
 Vec3 = tuple[float, float, float]
 
@@ -50,26 +51,6 @@ class HeadTagSpec:
 
 
 @dataclass(frozen=True)
-class CoilSpec:
-    """Figure-8 coil body and its tag mount, in the coil frame (see docs/design.md)."""
-
-    wing_radius_m: float = 0.035
-    wing_gap_m: float = 0.002  # between the two wings along y
-    thickness_m: float = 0.015
-    handle_length_m: float = 0.17
-    handle_width_m: float = 0.034
-    handle_height_m: float = 0.024
-    handle_rise_deg: float = 12.0  # the handle rises away from the head
-    tag_id: int = 4
-    tag_size_m: float = 0.030
-    mount_height_m: float = 0.045  # tag mount plate centre above the scalp-facing surface
-    mount_x_m: float = 0.0  # along the handle axis
-    mount_tilt_deg: float = 35.0  # tag normal tilted from -z towards -x (away from the handle)
-    mount_plate_m: float = 0.044  # edge of the square plate carrying the tag
-    mount_plate_thickness_m: float = 0.003
-
-
-@dataclass(frozen=True)
 class PointerSpec:
     """A tracked stylus: tags on a roof-shaped mount above the grip, a thin shaft to the tip.
 
@@ -91,11 +72,11 @@ class PointerSpec:
 
 @dataclass(frozen=True)
 class DigitizationSpec:
-    """The operator's scripted registration session before the coil is used (frames).
+    """The operator's scripted digitization before the coil is used (frames).
 
     Pivot calibration with the tip in a divot (fixed to the world, or to the head) while
     the stylus swings about two axes; the fiducials touched one by one, each held still;
-    a sweep of the tip over the upper head; then the coil session. ``fiducial_error_m``
+    a sweep of the tip over the upper head; then the coil is used. ``fiducial_error_m``
     is the operator's placement error on the skin (per fiducial, random along the skin);
     ``sweep_lifts`` moments where the tip leaves the skin by up to ``sweep_lift_m``
     (outliers a robust ICP must reject).
@@ -295,7 +276,7 @@ class SimParams:
     sensor: Sensor = field(default_factory=Sensor)
     motion: Motion = field(default_factory=Motion)
     events: Events = field(default_factory=Events)
-    pointer: PointerSpec | None = None  # a stylus body; with ``digitization``, a session
+    pointer: PointerSpec | None = None  # a stylus body; with ``digitization``, it digitizes
     digitization: DigitizationSpec | None = None
     coil_pivot: CoilPivotSpec | None = None  # the coil rocked on a divot instead of targets
     fps: float = 30.0
@@ -356,7 +337,7 @@ HARD_CAMERAS = (
 )
 
 # The template scalp as the head, placed by a known similarity transform (T_head_mri_true
-# in the truth): the registration session has something to recover.
+# in the truth): the digitization has something to recover.
 REGISTRATION_HEAD = HeadSpec(
     mesh_path=str(TEMPLATE_DIR / "scalp.ply"),
     landmarks_path=str(TEMPLATE_DIR / "landmarks.json"),
