@@ -1,8 +1,8 @@
 """Long-lived worker threads for image work (decode, detection, refinement).
 
-Tag detectors are made per thread and never freed (freeing a pupil-apriltags
-detector can corrupt the heap), so threads must not come and go: every caller
-shares these pools, one per size, for the life of the process.
+Tag detectors are made per thread and kept for the life of the process (making
+one costs the tag family's decode tables), so threads must not come and go:
+every caller shares these pools, one per size, for the life of the process.
 """
 
 from __future__ import annotations

@@ -57,8 +57,8 @@ def test_png_tag_black_square_is_24_mm_at_the_stated_dpi(tmp_path, capsys):
     )
     _, ids, _ = aruco.detectMarkers(small)
     assert sorted(ids.ravel().tolist()) == IDS
-    pupil = pytest.importorskip("pupil_apriltags")
-    found = pupil.Detector(families="tag36h11").detect(small)
+    pyapriltags = pytest.importorskip("pyapriltags")
+    found = pyapriltags.Detector(families="tag36h11").detect(small)
     assert sorted(d.tag_id for d in found) == IDS
 
 

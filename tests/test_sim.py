@@ -35,9 +35,9 @@ def paper_half() -> SimScene:
 
 @pytest.fixture(scope="module")
 def apriltag():
-    """One long-lived detector (pupil-apriltags' destructor can corrupt the heap)."""
-    pupil_apriltags = pytest.importorskip("pupil_apriltags")
-    return pupil_apriltags.Detector(families="tag36h11", quad_decimate=1.0, refine_edges=True)
+    """One long-lived detector for the module (making one builds the decode tables)."""
+    pyapriltags = pytest.importorskip("pyapriltags")
+    return pyapriltags.Detector(families="tag36h11", quad_decimate=1.0, refine_edges=True)
 
 
 def jpeg_gray(img: np.ndarray, quality: int) -> np.ndarray:

@@ -3,8 +3,8 @@
 Both backends return corners in OpenCV's pixel convention (pixel centres at
 integers) and OpenCV's corner order, matching ``geometry.tag_corners_tag``:
 
-- AprilTag 3 (pupil-apriltags) reports corners in the pixel-corner convention
-  and in a different order: OpenCV = apriltag[[1, 0, 3, 2]] - 0.5.
+- AprilTag 3 (pyapriltags, the AprilTag 3.4 C library) reports corners in the
+  pixel-corner convention and in a different order: OpenCV = apriltag[[1, 0, 3, 2]] - 0.5.
 - OpenCV's aruco puts its corners on the boundary pixels' centres, about half
   a pixel inside the true edge; we push each corner out along its two edge
   normals by ``ARUCO_EDGE_OFFSET_PX``.
@@ -86,13 +86,13 @@ def merge_rois(rois: Iterable[Roi]) -> list[Roi]:
 class _PerThread:
     """One backend detector per thread and configuration, created on first use, never freed.
 
-    Neither backend is safe to share between threads, and pupil-apriltags'
-    destructor can corrupt the heap (upstream PR #65: seen here as a later abort
-    inside OpenCV), so every detector made is kept in a process-wide registry and
-    shared by all TagDetector objects with the same configuration. At exit they are
-    disarmed rather than destroyed: pupil-apriltags frees the tag families before the
-    detector that still uses them, so its destructor at interpreter shutdown segfaulted
-    now and then (SIGSEGV after ``calibrate coil-centre`` had written its rig).
+    Neither backend is safe to share between threads, and a detector is costly to
+    make (the tag family's decode tables), so every detector made is kept in a
+    process-wide registry and shared by all TagDetector objects with the same
+    configuration. At exit they are disarmed rather than destroyed: the process is
+    ending and the OS reclaims the memory, while a destructor run during interpreter
+    shutdown can find its C library's bindings half torn down (the pupil-apriltags
+    binding used before segfaulted there now and then).
     """
 
     _registry: ClassVar[list] = []  # every detector ever made: never garbage-collected
@@ -122,7 +122,7 @@ class _PerThread:
 
     @classmethod
     def disarm_all(cls) -> None:
-        """Keep pupil-apriltags' ``__del__`` from freeing anything (the OS reclaims it)."""
+        """Keep the binding's ``__del__`` from freeing anything (the OS reclaims it)."""
         with cls._lock:
             for det in cls._registry:
                 if hasattr(det, "tag_detector_ptr"):
@@ -178,7 +178,13 @@ class TagDetector:
 
 
 class AprilTagDetector(TagDetector):
-    """AprilTag 3 via pupil-apriltags: edge-refined, the most accurate corners here."""
+    """AprilTag 3 via pyapriltags: edge-refined, the most accurate corners here.
+
+    pyapriltags bundles AprilTag 3.4. pupil-apriltags 1.0.4, used before, bundles a C
+    library from before upstream's fix #40 (2019): ``quad_segment_maxima`` leaked its
+    maxima arrays on every candidate quad with fewer than four corners, which made a
+    long demo grow 35 MB/h (README, "Long runs").
+    """
 
     name = "apriltag"
 
@@ -191,12 +197,12 @@ class AprilTagDetector(TagDetector):
         refine_edges: bool = True,
     ):
         super().__init__(allowed_ids, max_hamming)
-        import pupil_apriltags
+        import pyapriltags
 
         self.min_decision_margin = min_decision_margin
 
         def make(decimate: float):
-            return lambda: pupil_apriltags.Detector(
+            return lambda: pyapriltags.Detector(
                 families="tag36h11",
                 nthreads=1,
                 quad_decimate=decimate,
