@@ -21,6 +21,7 @@ from navapp.jsonio import read_json
 
 SUPPORTED_FAMILIES = ("tag36h11",)
 DIST_LENGTHS = (0, 4, 5, 8, 12, 14)
+ORTHONORMAL_TOL = 1e-14  # |R R^T - I| below which a rotation is taken as exact
 
 
 class RigError(UserError):
@@ -110,9 +111,12 @@ def _rigid(value: Any, where: str) -> np.ndarray:
         raise RigError(f"{where}: last row must be [0, 0, 0, 1], got {T[3].tolist()}")
     if not np.allclose(R @ R.T, np.eye(3), atol=1e-5) or np.linalg.det(R) < 0:
         raise RigError(f"{where}: rotation part is not a proper rotation (R R^T != I or det < 0)")
-    # Re-orthonormalise so downstream maths sees an exact rotation.
-    U, _, Vt = np.linalg.svd(R)
-    T[:3, :3] = U @ Vt
+    # Re-orthonormalise so downstream maths sees an exact rotation; one exact to double
+    # precision is kept as written, so a rig saved and loaded again (a live recording's
+    # rig.json) is the same to the bit and tracks the same.
+    if not np.allclose(R @ R.T, np.eye(3), atol=ORTHONORMAL_TOL, rtol=0):
+        U, _, Vt = np.linalg.svd(R)
+        T[:3, :3] = U @ Vt
     return T
 
 
