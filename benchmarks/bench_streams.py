@@ -74,11 +74,10 @@ class Bench:
 
 def encode_costs(state, n: int = 2000) -> None:
     """Per message, on one real state (head, coil, stimulation point and target present)."""
-    offset = 0.0
     t = []
     for i in range(n):
         t0 = time.perf_counter()
-        line = unity.encode(unity.pose_message(state, i, offset))
+        line = unity.encode(unity.pose_message(state, i))
         t.append(1e6 * (time.perf_counter() - t0))
     live = igtl.frame_transforms(state)
     u = []
@@ -111,7 +110,7 @@ def main() -> None:
         s = socket.create_connection(("127.0.0.1", hub.unity.port))
         with s, s.makefile("rb") as f:
             for line in f:
-                now = time.monotonic()
+                now = app.clock.now_s()
                 if stop.is_set():
                     return
                 if line.startswith(b'{"type":"pose"'):
@@ -124,7 +123,6 @@ def main() -> None:
     igc = [pyigtl.OpenIGTLinkClient("127.0.0.1", hub.igtl.port) for _ in range(a.clients)]
     igtl_lat: list[float] = []
     igtl_stream: list[float] = []
-    offset = hub.clock_offset_s
 
     def poll_igtl() -> None:
         while not stop.is_set():
@@ -132,8 +130,8 @@ def main() -> None:
                 for m in c.get_latest_messages():
                     if m.device_name != "HeadToTracker":
                         continue
-                    now = time.monotonic()
-                    capture = m.timestamp - offset
+                    now = app.clock.now_s()
+                    capture = m.timestamp - app.clock.zero_unix
                     igtl_lat.append(1000 * (now - capture))
                     ready = b.ready_at(capture)
                     if ready is not None:

@@ -185,8 +185,7 @@ def run_tracking_bench(
     detectors: list[str],
     variants: tuple[tuple[str, str, bool], ...] = VARIANTS,
 ) -> BenchReport:
-    from navapp.navigation import Navigator
-    from navapp.offline import prepare_rig, track_to_file
+    from navapp.offline import offline_pipeline, prepare_rig, track_to_file
     from navapp.sim import simulate
 
     workdir.mkdir(parents=True, exist_ok=True)
@@ -199,10 +198,10 @@ def run_tracking_bench(
             rig = prepare_rig(rec, detector)
             for label, fusion, still in variants:
                 out = workdir / f"{rec.name}-{detector}-{label}.jsonl"
-                nav = Navigator(None, filter_still=still)
-                summary = track_to_file(
-                    rec, out, detector, fusion, progress=False, rig=rig, navigator=nav
+                pipeline = offline_pipeline(
+                    rig, detector=detector, fusion=fusion, filter_still=still
                 )
+                summary = track_to_file(rec, out, pipeline, progress=False)
                 fig = RunFigures(preset, detector, label, summary.frames)
                 fig.frame_ms = summary.per_frame_ms
                 evaluate(rec, out, fig, rig)

@@ -31,8 +31,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_track(args: argparse.Namespace) -> int:
-    from navapp.navigation import Navigator, load_registration
-    from navapp.offline import prepare_rig, track_to_file
+    from navapp.navigation import load_registration
+    from navapp.offline import offline_pipeline, prepare_rig, track_to_file
 
     atomicio.check_writable(args.out)  # before minutes of tracking, not after
     T_head_mri = load_registration(args.registration) if args.registration else None
@@ -43,16 +43,16 @@ def _cmd_track(args: argparse.Namespace) -> int:
         anatomy = Anatomy.load_template()
     filter_still = args.filter == "still" if args.filter else args.fusion == "joint"
     rig = prepare_rig(Path(args.rec), args.detector)
-    summary = track_to_file(
-        args.rec,
-        args.out,
+    pipeline = offline_pipeline(
+        rig,
+        anatomy,
+        T_head_mri,
         detector=args.detector,
         fusion=args.fusion,
         use_roi=not args.no_roi,
-        progress=not args.quiet,
-        rig=rig,
-        navigator=Navigator(anatomy, T_head_mri, filter_still),
+        filter_still=filter_still,
     )
+    summary = track_to_file(args.rec, args.out, pipeline, progress=not args.quiet)
     for line in summary.lines():
         print(line)
     if summary.frames == 0 or not any(summary.frames_with.values()):

@@ -333,10 +333,10 @@ def _cmd_layout(args: argparse.Namespace) -> int:
 
 def _tracked_poses(path: str, rig: Rig, body: str) -> list:
     """``T_world_body`` of every frame of a recording in which the body is tracked."""
-    from navapp.offline import iter_track
+    from navapp.offline import iter_track, offline_pipeline
 
     rec = Recording.open(path)
-    poses = [r.T_world(body) for r in iter_track(rec, rig)]
+    poses = [st.result.T_world(body) for st in iter_track(rec, offline_pipeline(rig))]
     return [T for T in poses if T is not None]
 
 

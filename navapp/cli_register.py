@@ -51,7 +51,7 @@ def _cmd_register(args: argparse.Namespace) -> int:
     """Errors a user can fix are caught by ``navapp.cli.main`` (one line, status 2)."""
     from navapp.anatomy import Anatomy
     from navapp.atomicio import check_writable
-    from navapp.offline import iter_track, prepare_rig
+    from navapp.offline import iter_track, offline_pipeline, prepare_rig
     from navapp.recording import Recording
 
     check_writable(args.out)  # before the tracking, not after
@@ -77,7 +77,8 @@ def _cmd_register(args: argparse.Namespace) -> int:
         if not sub.frames:
             raise DigitizationLogError(f"{args.rec}: no recorded frame lies in a digitization step")
         rig = prepare_rig(args.rec, args.detector)
-        poses = poses_from_results(iter_track(sub, rig, detector=args.detector))
+        states = iter_track(sub, offline_pipeline(rig, detector=args.detector))
+        poses = poses_from_results(st.result for st in states)
     t1 = time.perf_counter()
     anatomy = Anatomy.load_template()
     result = register_digitization(

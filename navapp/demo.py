@@ -1,8 +1,9 @@
 """`navapp demo` (terminal): the tracking pipeline live on the simulated rig.
 
-Renders the `paper` preset frame by frame, tracks it exactly as `navapp track`
-would (same Tracker), and prints each frame's coil-in-head pose next to the
-simulator's truth, so what the tracker claims can be checked by eye.
+Renders the `paper` preset frame by frame, runs each frame set through the pipeline of
+`navapp track` and the app (`NavigationPipeline.step`), and prints each frame's
+coil-in-head pose next to the simulator's truth, so what the tracker claims can be
+checked by eye.
 """
 
 from __future__ import annotations
@@ -10,12 +11,11 @@ from __future__ import annotations
 import time
 from concurrent.futures import ThreadPoolExecutor
 
-import cv2
 import numpy as np
 
+from navapp.frames import CameraFrame, FrameSet
 from navapp.geometry import inv_T, rotation_error_deg, transform_points
-from navapp.navigation import Navigator
-from navapp.tracking.tracker import Tracker
+from navapp.pipeline import NavigationPipeline
 
 POINT_20MM_COIL = np.array([0.0, 0.0, 0.02])
 
@@ -30,33 +30,31 @@ def run_terminal_demo(frames: int = 90, seed: int = 1, preset: str = "paper") ->
         "frame | head tags | coil cams | coil-in-head xyz mm         | err mm | rot err deg "
         "| sigma mm | track ms"
     )
-    nav = Navigator(None)  # the same filtered coil-in-head pose as track and the app
     errors = []
     with ThreadPoolExecutor(max_workers=3, thread_name_prefix="navapp-demo") as pool:
-        tracker = Tracker(scene.rig, executor=pool)
+        pipeline = NavigationPipeline(scene.rig, executor=pool)
         for f in range(frames):
-            images = scene.render(f)
-            gray = {c: cv2.cvtColor(im, cv2.COLOR_BGR2GRAY) for c, im in images.items()}
+            t_s = f / scene.fps
+            images = {c: CameraFrame(c, t_s, image_bgr=im) for c, im in scene.render(f).items()}
             t0 = time.perf_counter()
-            res = tracker.process(gray, f, f / scene.fps)
-            filtered = nav.update(res)
+            st = pipeline.step(FrameSet(f, t_s, images, source_frame=f))
             ms = 1000 * (time.perf_counter() - t0)
-            head = res.bodies.get("head")
-            coil = res.bodies.get("coil")
+            head = st.result.bodies.get("head")
+            coil = st.result.bodies.get("coil")
             head_tags = ",".join(map(str, head.tags)) if head else "-"
             coil_cams = ",".join(coil.cameras) if coil else "-"
-            if filtered.T_head_coil is None:
+            if st.T_head_coil is None:
                 print(f"{f:5d} | {head_tags:9} | {coil_cams:9} | {'not tracked':27} |")
                 continue
             truth = scene.state(f).T_world_body
             T_true = inv_T(truth["head"]) @ truth["coil"]
-            T = filtered.T_head_coil
+            T = st.T_head_coil
             err = 1000 * np.linalg.norm(
                 transform_points(T, POINT_20MM_COIL) - transform_points(T_true, POINT_20MM_COIL)
             )
             errors.append(err)
             xyz = " ".join(f"{v:8.2f}" for v in 1000 * T[:3, 3])
-            sigma = 1000 * np.sqrt(np.trace(filtered.cov_head_coil[3:, 3:]))
+            sigma = 1000 * np.sqrt(np.trace(st.cov_head_coil[3:, 3:]))
             print(
                 f"{f:5d} | {head_tags:9} | {coil_cams:9} | {xyz} | {err:6.3f} | "
                 f"{rotation_error_deg(T[:3, :3], T_true[:3, :3]):11.3f} | {sigma:8.3f} | {ms:8.1f}"

@@ -261,6 +261,7 @@ def pulse_summary(pulses: list[StimulationEvent]) -> dict:
     e = ev.errors
     last = {
         "time_s": ev.time_s,
+        "time_unix": ev.time_unix,
         "label": ev.label,
         "on_target": ev.on_target,
         "target": None if ev.target is None else ev.target.name,

@@ -1,9 +1,9 @@
-"""From a frame's tracking result to the quantities of a TMS session.
+"""From a frame's tracking result to the quantities of a TMS session: the coil in the
+head, filtered, and the stimulation point on the cortex with how far to trust it.
 
-One stage used by ``navapp track`` and by the live app alike, so a recording
-re-tracked offline gives exactly what was shown live: the (filtered) pose of
-the coil in the head, the stimulation point on the cortex and how far to
-trust it.
+The stages after tracking in ``navapp.pipeline.NavigationPipeline``, the one pipeline that
+``navapp track`` and the live app both run, so a recording re-tracked offline gives exactly
+what was shown live.
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ import numpy as np
 
 from navapp.anatomy import Anatomy
 from navapp.errors import UserError
-from navapp.geometry import as_list
 from navapp.jsonio import read_json
 from navapp.targeting import (
     StimulationPoint,
@@ -23,6 +22,7 @@ from navapp.targeting import (
     stimulation_point,
     stimulation_uncertainty,
 )
+from navapp.tracking.body_pose import relative_pose
 from navapp.tracking.filter import StillnessFilter
 from navapp.tracking.tracker import FrameResult
 
@@ -48,24 +48,24 @@ def load_registration(path: str | Path) -> np.ndarray:
     return T
 
 
+def coil_in_head(r: FrameResult) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """``T_head_coil`` and its 6x6 covariance from this frame's head and coil poses;
+    ``(None, None)`` unless both are tracked."""
+    head, coil = r.bodies.get("head"), r.bodies.get("coil")
+    if head is None or coil is None:
+        return None, None
+    return relative_pose(head, coil)
+
+
 @dataclass(frozen=True)
 class NavFrame:
     """Navigation quantities of one frame; None where the coil or head is not tracked."""
 
     T_head_coil: np.ndarray | None  # filtered
     cov_head_coil: np.ndarray | None
-    frames_averaged: int
+    frames_averaged: int  # measurements in the filter's fit: 1 in motion, 0 when not tracked
     stim: StimulationPoint | None
     stim_uncertainty: StimulationUncertainty | None
-
-    def to_json(self) -> dict:
-        u = self.stim_uncertainty
-        return {
-            "stim_point_head": None if self.stim is None else as_list(self.stim.point_head),
-            "stim": None if self.stim is None else self.stim.to_json(),
-            "stim_sigma_mm": None if u is None else float(u.sigma_mm),
-            "frames_averaged": self.frames_averaged,
-        }
 
 
 class Navigator:
@@ -78,13 +78,16 @@ class Navigator:
         filter_still: bool = True,
     ):
         self.anatomy = anatomy
-        self.T_head_mri = np.eye(4) if T_head_mri is None else T_head_mri
+        self.T_head_mri = np.eye(4) if T_head_mri is None else np.asarray(T_head_mri, float)
         self.filter = StillnessFilter() if filter_still else None
 
-    def update(self, r: FrameResult) -> NavFrame:
-        T, cov, n = r.T_head_coil, r.cov_head_coil, 1
+    def update(
+        self, T_head_coil: np.ndarray | None, cov_head_coil: np.ndarray | None, timestamp_s: float
+    ) -> NavFrame:
+        """One frame's raw coil-in-head pose (captured at ``timestamp_s``) in, filtered out."""
+        T, cov, n = T_head_coil, cov_head_coil, 1
         if self.filter is not None:
-            f = self.filter.update(T, cov, r.timestamp_s)
+            f = self.filter.update(T, cov, timestamp_s)
             if f is not None:
                 T, cov, n = f.T, f.cov, f.frames_averaged
         if T is None:
@@ -95,20 +98,3 @@ class Navigator:
             if stim is not None and cov is not None:
                 unc = stimulation_uncertainty(stim, T, cov)
         return NavFrame(T, cov, n, stim, unc)
-
-
-def frame_json(r: FrameResult, nav: NavFrame) -> dict:
-    """The navigation keys of a poses.jsonl line (they override the raw coil poses)."""
-    out = nav.to_json()
-    out["T_head_coil_raw"] = as_list(r.T_head_coil)
-    if nav.T_head_coil is not None:
-        out["T_head_coil"] = as_list(nav.T_head_coil)
-        T_world_head = r.T_world("head")
-        out["T_world_coil_raw"] = as_list(r.T_world("coil"))
-        out["T_world_coil"] = as_list(T_world_head @ nav.T_head_coil)
-        c = nav.cov_head_coil
-        out["T_head_coil_sigma"] = {
-            "translation_mm": float(1000 * np.sqrt(max(np.trace(c[3:, 3:]), 0.0))),
-            "rotation_deg": float(np.degrees(np.sqrt(max(np.trace(c[:3, :3]), 0.0)))),
-        }
-    return out

@@ -1,12 +1,13 @@
-"""Track a recording folder: prefetching decode, per-camera detection in threads, JSON lines out.
+"""Track a recording folder through the navigation pipeline: ``poses.jsonl`` out.
 
-Throughput comes from overlap: while frame k is being detected and fused, the
-JPEGs of the next frames are already being decoded in the worker threads.
+Every frame goes through ``NavigationPipeline.step``, as live frames do. Throughput comes
+from overlap: while frame k is being detected and fused, the images of the next frames
+are already being decoded (by the one decoder, ``navapp.frames.decode_gray``) in the
+worker threads.
 """
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from collections import deque
@@ -18,11 +19,12 @@ from pathlib import Path
 import numpy as np
 
 from navapp import atomicio
-from navapp.config import Rig
-from navapp.geometry import as_list
-from navapp.navigation import Navigator, frame_json
-from navapp.recording import FrameError, FrameInfo, Recording, decode_gray
-from navapp.tracking.tracker import FrameResult, Tracker
+from navapp.anatomy import Anatomy
+from navapp.config import CameraModel, Rig
+from navapp.frames import DecodedFrames, FrameError, FrameSet, decode_gray
+from navapp.pipeline import NavigationPipeline, NavState
+from navapp.poses_jsonl import pose_line
+from navapp.recording import FrameInfo, Recording
 from navapp.workers import shared_pool
 
 PREFETCH_FRAMES = 3
@@ -53,52 +55,77 @@ class TrackSummary:
         return out
 
 
-def _decode(rec: Recording, info: FrameInfo, cam: str) -> tuple[np.ndarray | None, str | None]:
-    try:
-        path, data = rec.read_bytes(info.index, cam)
-        return decode_gray(data, str(path), rec.rig.camera(cam)), None
-    except FrameError as e:
-        return None, str(e)
+def _decode(rec: Recording, info: FrameInfo, camera: CameraModel) -> np.ndarray:
+    """One camera's image of one frame, through the one decoder (``navapp.frames``)."""
+    path, data = rec.read_bytes(info.index, camera.name)
+    return decode_gray(data, str(path), camera)
+
+
+def _decoded(futures: dict[str, Future]) -> DecodedFrames:
+    images: dict[str, np.ndarray | None] = {}
+    errors: dict[str, str] = {}
+    for cam, fut in futures.items():
+        try:
+            images[cam] = fut.result()
+        except FrameError as e:
+            images[cam] = None
+            errors[cam] = str(e)
+    return DecodedFrames(images, errors)
+
+
+def offline_pipeline(
+    rig: Rig,
+    anatomy: Anatomy | None = None,
+    T_head_mri: np.ndarray | None = None,
+    *,
+    detector: str = "apriltag",
+    fusion: str = "joint",
+    use_roi: bool = True,
+    filter_still: bool = True,
+    workers: int = 3,
+) -> NavigationPipeline:
+    """The navigation pipeline on the process-wide pool (``navapp.workers``): the
+    detectors live in its threads."""
+    return NavigationPipeline(
+        rig,
+        anatomy,
+        T_head_mri,
+        detector=detector,
+        fusion=fusion,
+        use_roi=use_roi,
+        filter_still=filter_still,
+        executor=shared_pool(workers),
+    )
 
 
 def iter_track(
     rec: Recording,
-    rig: Rig | None = None,
-    detector: str = "apriltag",
-    fusion: str = "joint",
-    use_roi: bool = True,
-    workers: int = 3,
+    pipeline: NavigationPipeline,
     on_warning: Callable[[str], None] | None = None,
-) -> Iterator[FrameResult]:
-    """Yield one FrameResult per listed frame, in order; unusable images are warned and skipped.
-
-    Work runs on the process-wide pool (``navapp.workers``): the detectors live in
-    its threads.
-    """
-    rig = rig or rec.rig
-    cams = rig.camera_names
+    workers: int = 3,
+) -> Iterator[NavState]:
+    """Yield ``pipeline.step`` of every listed frame, in order; unusable images are warned
+    and skipped (that camera only). Images are decoded ``PREFETCH_FRAMES`` ahead."""
+    cams = pipeline.rig.cameras
     pool = shared_pool(workers)
-    tracker = Tracker(rig, detector=detector, fusion=fusion, use_roi=use_roi, executor=pool)
-    pending: deque[tuple[FrameInfo, list[Future]]] = deque()
+    pending: deque[tuple[FrameInfo, dict[str, Future]]] = deque()
     frames = iter(rec.frames)
 
     def submit_next() -> None:
         info = next(frames, None)
         if info is not None:
-            pending.append((info, [pool.submit(_decode, rec, info, c) for c in cams]))
+            pending.append((info, {c.name: pool.submit(_decode, rec, info, c) for c in cams}))
 
     for _ in range(PREFETCH_FRAMES):
         submit_next()
     while pending:
         info, futs = pending.popleft()
         submit_next()
-        decoded = [f.result() for f in futs]
-        images = {c: d[0] for c, d in zip(cams, decoded, strict=True)}
-        errors = {c: d[1] for c, d in zip(cams, decoded, strict=True) if d[1]}
+        decoded = _decoded(futs)
         if on_warning:
-            for msg in errors.values():
+            for msg in decoded.errors.values():
                 on_warning(msg)
-        yield tracker.process(images, info.index, info.timestamp_s, errors)
+        yield pipeline.step(FrameSet(info.index, info.timestamp_s, {}), decoded=decoded)
 
 
 def prepare_rig(rec_path: str | Path, detector: str = "apriltag") -> Rig:
@@ -117,59 +144,17 @@ def prepare_rig(rec_path: str | Path, detector: str = "apriltag") -> Rig:
     return res.rig
 
 
-def result_to_json(r: FrameResult) -> dict:
-    """One line of poses.jsonl (docs/design.md), with uncertainty and provenance."""
-    out: dict = {"frame": r.frame, "timestamp_s": r.timestamp_s}
-    for name, pose in r.bodies.items():
-        out[f"T_world_{name}"] = None if pose is None else as_list(pose.T_world_body)
-    out["T_head_coil"] = as_list(r.T_head_coil)
-    if r.cov_head_coil is not None:
-        c = r.cov_head_coil
-        out["T_head_coil_sigma"] = {
-            "translation_mm": float(1000 * np.sqrt(max(np.trace(c[3:, 3:]), 0.0))),
-            "rotation_deg": float(np.degrees(np.sqrt(max(np.trace(c[:3, :3]), 0.0)))),
-        }
-    else:
-        out["T_head_coil_sigma"] = None
-    out["bodies"] = {
-        name: None
-        if p is None
-        else {
-            "sigma_translation_mm": p.sigma_translation_mm,
-            "sigma_rotation_deg": p.sigma_rotation_deg,
-            "residual_px": p.residual_px,
-            "cameras": list(p.cameras),
-            "tags": list(p.tags),
-            "rejected": [{"camera": c, "tag": t, "reason": why} for c, t, why in p.rejected],
-            "method": p.method,
-        }
-        for name, p in r.bodies.items()
-    }
-    out["cameras"] = {
-        name: {
-            "tags": [d.tag_id for d in c.detections],
-            "search": c.search,
-            "error": c.error,
-            "detect_ms": round(c.detect_ms, 2),
-        }
-        for name, c in r.cameras.items()
-    }
-    return out
-
-
 def track_to_file(
     rec_path: str | Path,
     out_path: str | Path,
-    detector: str = "apriltag",
-    fusion: str = "joint",
-    use_roi: bool = True,
+    pipeline: NavigationPipeline | None = None,
     progress: bool = True,
-    rig: Rig | None = None,
-    navigator: Navigator | None = None,
 ) -> TrackSummary:
-    """Track a recording into a JSON-lines file; returns the summary."""
+    """Track a recording into ``poses.jsonl``; returns the summary. ``pipeline``: the
+    recording's rig, no anatomy, by default."""
     rec = Recording.open(rec_path)
-    summary = TrackSummary(frames_with={b: 0 for b in (rig or rec.rig).bodies})
+    pipeline = pipeline or offline_pipeline(rec.rig)
+    summary = TrackSummary(frames_with={b: 0 for b in pipeline.rig.bodies})
     summary.warnings.extend(rec.warnings)
     for w in rec.warnings:
         print(f"warning: {w}", file=sys.stderr)
@@ -183,16 +168,13 @@ def track_to_file(
     t_start = time.perf_counter()
     t_prev = t_start
     with atomicio.atomic_open(out_path) as f:  # under its name only when complete
-        for i, r in enumerate(iter_track(rec, rig, detector, fusion, use_roi, on_warning=warn)):
-            line = result_to_json(r)
-            if navigator is not None:
-                line.update(frame_json(r, navigator.update(r)))
-            f.write(json.dumps(line) + "\n")
+        for i, st in enumerate(iter_track(rec, pipeline, on_warning=warn)):
+            f.write(pose_line(st))
             now = time.perf_counter()
             summary.per_frame_ms.append(1000 * (now - t_prev))
             t_prev = now
             summary.frames += 1
-            for b, p in r.bodies.items():
+            for b, p in st.result.bodies.items():
                 summary.frames_with[b] += p is not None
             if progress and sys.stderr.isatty():
                 done = (i + 1) / n

@@ -14,20 +14,16 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import simplejpeg
 
 from navapp.config import Rig, load_rig, save_rig
 from navapp.errors import UserError
+from navapp.frames import FrameError, decode_gray
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png")
 
 
 class RecordingError(UserError):
     """A recording folder that cannot be read at all; the message names the file."""
-
-
-class FrameError(UserError):
-    """One image that cannot be used; the rest of the recording still can."""
 
 
 @dataclass(frozen=True)
@@ -76,37 +72,6 @@ class Recording:
     def read_gray(self, frame: int, camera: str) -> np.ndarray:
         p, data = self.read_bytes(frame, camera)
         return decode_gray(data, str(p), self.rig.camera(camera))
-
-
-def decode_gray(data: bytes, name: str, camera=None) -> np.ndarray:
-    """Decode an encoded image to 8-bit grey; raise ``FrameError`` naming ``name`` if unusable.
-
-    A JPEG without its end-of-image marker is truncated: libjpeg would silently
-    fill the missing rows with grey, which would corrupt corners there.
-    """
-    if len(data) < 8:
-        raise FrameError(f"{name}: empty or truncated image file")
-    is_jpeg = data[:2] == b"\xff\xd8"
-    if is_jpeg and data.rstrip(b"\x00")[-2:] != b"\xff\xd9":
-        raise FrameError(f"{name}: truncated JPEG (no end-of-image marker)")
-    img = None
-    if is_jpeg:
-        # libjpeg-turbo straight to grey skips the chroma planes: 3x faster than
-        # cv2.imdecode(IMREAD_GRAYSCALE), which decodes colour and converts.
-        try:
-            img = simplejpeg.decode_jpeg(data, colorspace="GRAY")[..., 0]
-        except ValueError as e:
-            raise FrameError(f"{name}: corrupt JPEG ({e})") from None
-    else:
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise FrameError(f"{name}: not a decodable image")
-    if camera is not None and (img.shape[1], img.shape[0]) != (camera.width, camera.height):
-        raise FrameError(
-            f"{name}: image is {img.shape[1]}x{img.shape[0]}, "
-            f"rig.json says {camera.name} is {camera.width}x{camera.height}"
-        )
-    return img
 
 
 def _read_frames_csv(path: Path) -> tuple[list[FrameInfo], list[str]]:
@@ -162,13 +127,18 @@ class RecordingWriter:
             raise FrameError(f"could not encode a {image.shape} image as {self.ext}")
         return buf.tobytes()
 
-    def write_frame(self, index: int, timestamp_s: float, images: dict[str, np.ndarray | bytes]):
-        """Write one frame set; values are images or already-encoded bytes."""
+    def write_frame(
+        self, index: int, timestamp_s: float, images: dict[str, np.ndarray | bytes]
+    ) -> float:
+        """Write one frame set; values are images or already-encoded bytes. Returns the
+        timestamp as ``frames.csv`` holds it (to the microsecond), as a reader gets it."""
         for cam, img in images.items():
             data = img if isinstance(img, bytes) else self.encode(img)
             (self.path / cam / f"{index:06d}{self.ext}").write_bytes(data)
-        self._csv.write(f"{index},{timestamp_s:.6f}\n")
+        text = f"{timestamp_s:.6f}"
+        self._csv.write(f"{index},{text}\n")
         self._csv.flush()
+        return float(text)
 
     def close(self) -> None:
         if not self._csv.closed:

@@ -873,7 +873,9 @@ def stimulation_uncertainty(
 @dataclass(frozen=True, eq=False)
 class StimulationEvent:
     """One TMS pulse: when, where the coil was, what it hit, against which target, and how
-    sure the tracking was. ``time_s`` is on the session clock of the poses."""
+    sure the tracking was. ``time_s`` is on the session clock of the poses
+    (``navapp.clock``), ``time_unix`` the same instant as Unix time (None in journals
+    written before it was recorded)."""
 
     time_s: float
     T_head_coil: np.ndarray | None
@@ -885,10 +887,12 @@ class StimulationEvent:
     uncertainty: StimulationUncertainty | None
     on_target: bool | None = None
     label: str = ""
+    time_unix: float | None = None
 
     def to_json(self) -> dict:
         return {
             "time_s": self.time_s,
+            "time_unix": self.time_unix,
             "T_head_coil": as_list(self.T_head_coil),
             "T_head_mri": as_list(self.T_head_mri),
             "stim": None if self.stim is None else self.stim.to_json(),
@@ -916,6 +920,7 @@ class StimulationEvent:
             sub("uncertainty", StimulationUncertainty),
             d.get("on_target"),
             str(d.get("label", "")),
+            None if d.get("time_unix") is None else float(d["time_unix"]),
         )
 
 
@@ -930,6 +935,7 @@ def stimulation_event(
     perturbation: Perturbation = "right",
     on_target: bool | None = None,
     label: str = "",
+    time_unix: float | None = None,
 ) -> StimulationEvent:
     """Record a pulse from this frame's poses: computes the point, errors and uncertainty."""
     stim = stimulation_point(anatomy, T_head_coil, T_head_mri)
@@ -946,4 +952,5 @@ def stimulation_event(
         unc,
         on_target,
         label,
+        None if time_unix is None else float(time_unix),
     )

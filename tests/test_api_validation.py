@@ -174,7 +174,7 @@ def test_jpeg_uploads_cut_short_or_corrupt(service) -> None:
         err = one_line(post(server, "/api/cameras/tab/upload", data, content_type="image/jpeg"))
         assert "JPEG" in err, err
     assert re.search(
-        r"body: not a decodable JPEG \(.*\)",
+        r"body: truncated JPEG \(no end-of-image marker\)",
         one_line(post(server, "/api/cameras/tab/upload", cut, content_type="image/jpeg")),
     )
 

@@ -34,6 +34,7 @@ from navapp.geometry import (
     tag_corners_tag,
     transform_points,
 )
+from navapp.navigation import coil_in_head
 from navapp.recording import FrameInfo, Recording, RecordingWriter
 from navapp.tracking.detect import TagDetection, make_detector
 from navapp.tracking.tracker import Tracker
@@ -407,7 +408,7 @@ def _coil_in_head_errors_mm(rec: Recording, rig: Rig) -> tuple[np.ndarray, np.nd
     trans, point = [], []
     for info in rec.frames:
         images = {c: rec.read_gray(info.index, c) for c in rig.camera_names}
-        T = tracker.process(images, info.index, info.timestamp_s).T_head_coil
+        T, _ = coil_in_head(tracker.process(images, info.index, info.timestamp_s))
         if T is not None:
             T_true = truth[info.index]
             trans.append(np.linalg.norm(T[:3, 3] - T_true[:3, 3]))

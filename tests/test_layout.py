@@ -22,6 +22,7 @@ from navapp.calibration.layout import (
 )
 from navapp.config import BodySpec, Rig, load_rig, save_rig
 from navapp.geometry import inv_T, make_T, rotation_angle_rad, so3_exp, transform_points
+from navapp.navigation import coil_in_head
 from navapp.recording import Recording, RecordingWriter
 from navapp.tracking.tracker import Tracker
 from tests.test_extrinsics import body_poses, make_rig, relative_errors, synthesize
@@ -188,7 +189,7 @@ def _point_errors_mm(rec: Recording, rig: Rig, truth: dict[int, np.ndarray]) -> 
     out = []
     for info in rec.frames:
         images = {c: rec.read_gray(info.index, c) for c in rig.camera_names}
-        T = tracker.process(images, info.index, info.timestamp_s).T_head_coil
+        T, _ = coil_in_head(tracker.process(images, info.index, info.timestamp_s))
         if T is not None:
             err = transform_points(T, p_coil) - transform_points(truth[info.index], p_coil)
             out.append(1000.0 * np.linalg.norm(err))

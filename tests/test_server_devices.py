@@ -22,8 +22,8 @@ import viser
 import websockets
 
 from navapp.calibration.intrinsics import CameraIntrinsics, save_calibration
-from navapp.cameras.frames import CameraFrame, FrameSet
 from navapp.cameras.live_recording import LiveRecorder
+from navapp.frames import CameraFrame, FrameSet
 from navapp.geometry import inv_T, project_points
 from navapp.offline import track_to_file
 from navapp.recording import Recording

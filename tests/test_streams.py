@@ -504,7 +504,7 @@ def test_three_clients_each_get_matching_poses_while_bad_clients_do_not_slow_the
             assert checked >= 0.5 * len(c.poses) > 0
         # OpenIGTLink: millimetres, capture time as the timestamp, no pose while untracked.
         recs = sorted(lv.states.copy().values(), key=lambda r: r[0])
-        times = np.array([r[0] + hub.clock_offset_s for r in recs])
+        times = np.array([app.clock.unix(r[0]) for r in recs])
         names = {"HeadToTracker": 1, "CoilToTracker": 2, "CoilToHead": 3, "MriToHead": 5}
         checked = 0
         for i in range(3):

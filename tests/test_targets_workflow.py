@@ -12,7 +12,7 @@ from test_session import target  # one test target for the journal tests
 
 from navapp.anatomy import Anatomy
 from navapp.config import rig_from_dict
-from navapp.server.live import LiveNavigator
+from navapp.pipeline import NavigationPipeline
 from navapp.session import JOURNAL, PendingTarget, Session, encode_record, open_session
 from navapp.targeting import (
     OnTargetThresholds,
@@ -77,7 +77,7 @@ def test_a_partial_update_keeps_the_other_fields_and_round_trips() -> None:
 def test_a_wider_limit_of_the_active_target_turns_a_coil_on(anatomy: Anatomy, rig_dict) -> None:
     """The coil 5 mm off the scalp over C3: off with the default gap band (up to 4 mm),
     on with a target of its own band (up to 7 mm); the monitor follows the active one."""
-    nav = LiveNavigator(rig_from_dict(rig_dict), anatomy)
+    nav = NavigationPipeline(rig_from_dict(rig_dict), anatomy)
     c3 = target_from_label(anatomy, "C3")
     wide = c3.with_thresholds(
         OnTargetThresholds.from_json({"gap_on_mm": [-2, 7], "gap_off_mm": [-4, 9]})

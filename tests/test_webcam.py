@@ -14,8 +14,8 @@ import cv2
 import numpy as np
 import pytest
 
-from navapp.cameras.frames import FrameSet
 from navapp.cameras.webcam import WebcamSource, WebcamSpec
+from navapp.frames import FrameSet
 from navapp.sim import SimScene
 
 FPS = 30.0

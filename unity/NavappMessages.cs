@@ -140,6 +140,7 @@ namespace Navapp
         public int schema;
         public int seq;
         public double time_s;
+        public double time_unix;
         public string label;
         public bool on_target;
         public RelativePose coil_in_head;

@@ -28,9 +28,10 @@ import numpy as np
 import simplejpeg
 
 from navapp.calibration.intrinsics import CameraIntrinsics, load_intrinsics
-from navapp.cameras.frames import CameraFrame, now_s
+from navapp.clock import now_s
 from navapp.config import CameraModel
 from navapp.errors import UserError
+from navapp.frames import CameraFrame
 
 DEFAULT_HFOV_DEG = 65.0
 MAX_SIDE_PX = 4096

@@ -18,8 +18,9 @@ from pathlib import Path
 
 import cv2
 
-from navapp.cameras.frames import CameraFrame, FrameSet, now_s
+from navapp.clock import now_s
 from navapp.config import Rig
+from navapp.frames import CameraFrame, FrameSet
 
 STALL_AFTER_S = 1.0
 BACKOFF_S = (0.5, 1.0, 2.0, 5.0, 10.0)

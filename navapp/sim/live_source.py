@@ -26,8 +26,9 @@ from typing import BinaryIO
 
 import cv2
 
-from navapp.cameras.frames import CameraFrame, FrameSet, now_s
+from navapp.clock import now_s
 from navapp.config import Rig
+from navapp.frames import CameraFrame, FrameSet
 
 
 def _render_clip(out: BinaryIO, preset: str, seed: int, scale: float, frames: int, q: int) -> None:

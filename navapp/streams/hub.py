@@ -16,7 +16,6 @@ import time
 from collections import deque
 from typing import TYPE_CHECKING
 
-from navapp.cameras.frames import now_s
 from navapp.errors import UserError
 from navapp.netaddr import is_loopback
 from navapp.streams import igtl, unity
@@ -25,7 +24,7 @@ from navapp.streams.igtl import IgtlServer
 from navapp.streams.tcp import UnityServer
 
 if TYPE_CHECKING:
-    from navapp.server.live import NavState
+    from navapp.pipeline import NavState
     from navapp.server.service.app import NavApp
     from navapp.server.web.server import Server
 
@@ -63,7 +62,6 @@ class StreamHub:
         self.igtl: IgtlServer | None = None
         self._ports = (unity_port, igtl_port)
         self.seq = 0
-        self.clock_offset_s = time.time() - now_s()  # Unix time - session clock
         self.encode_us: dict[str, deque[float]] = {
             "unity": deque(maxlen=2000),
             "igtl": deque(maxlen=2000),
@@ -179,10 +177,10 @@ class StreamHub:
     def publish(self, st: NavState) -> None:
         """Encode ``st`` once per stream (only for streams with clients) and fan it out."""
         self.seq += 1
-        time_unix = st.timestamp_s + self.clock_offset_s
+        time_unix = st.time_unix
         if self.unity is not None and self.unity.listeners:
             t0 = time.perf_counter()
-            data = unity.encode(unity.pose_message(st, self.seq, self.clock_offset_s))
+            data = unity.encode(unity.pose_message(st, self.seq))
             self.encode_us["unity"].append(1e6 * (time.perf_counter() - t0))
             self.unity.publish(data)
         if self.igtl is None:

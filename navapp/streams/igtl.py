@@ -42,7 +42,7 @@ import pyigtl
 from navapp.streams.fanout import Client, Limits, StreamServer
 
 if TYPE_CHECKING:
-    from navapp.server.live import NavState
+    from navapp.pipeline import NavState
     from navapp.targeting import StimulationEvent
 
 HEADER = struct.Struct(">H12s20sIIQQ")  # version, type, device, timestamp (2), size, CRC
@@ -126,6 +126,7 @@ def pulse_text(ev: StimulationEvent, seq: int, target_id: str | None) -> str:
         {
             "seq": seq,
             "time_s": round(ev.time_s, 6),
+            "time_unix": None if ev.time_unix is None else round(ev.time_unix, 6),
             "label": ev.label,
             "on_target": bool(ev.on_target),
             "target": target_id,

@@ -36,7 +36,7 @@ from navapp.errors import UserError
 from navapp.geometry import R_from_quat_wxyz, quat_wxyz_from_R
 
 if TYPE_CHECKING:
-    from navapp.server.live import NavState
+    from navapp.pipeline import NavState
     from navapp.targeting import GuidanceErrors, StimulationEvent, StimulationPoint, Target
 
 SCHEMA = 1
@@ -221,7 +221,7 @@ class PoseMessage:
     schema: int
     seq: int  # per stream, counts every published update (gaps: this client skipped)
     frame: int  # navapp's frame-set index
-    timestamp_s: float  # capture time on navapp's session clock (monotonic seconds)
+    timestamp_s: float  # capture time on navapp's session clock (navapp/clock.py, seconds)
     time_unix: float  # the same instant as Unix time
     latency_ms: float  # capture to tracked
     head: BodyPose
@@ -252,7 +252,8 @@ class PulseMessage:
     type: str
     schema: int
     seq: int  # 1 for the session's first pulse
-    time_s: float  # session clock
+    time_s: float  # session clock, the clock of the poses' timestamp_s
+    time_unix: float  # the same instant as Unix time (0.0 for a pulse journalled without it)
     label: str
     on_target: bool
     coil_in_head: RelativePose
@@ -433,8 +434,8 @@ def guidance(e: GuidanceErrors | None) -> Guidance:
     )
 
 
-def pose_message(st: NavState, seq: int, clock_offset_s: float) -> PoseMessage:
-    """The Unity update of one ``NavState``; ``clock_offset_s`` = Unix time - session clock."""
+def pose_message(st: NavState, seq: int) -> PoseMessage:
+    """The Unity update of one ``NavState``."""
     bodies = st.bodies
     sigma = None if st.uncertainty is None else st.uncertainty.sigma_mm
     return PoseMessage(
@@ -443,7 +444,7 @@ def pose_message(st: NavState, seq: int, clock_offset_s: float) -> PoseMessage:
         seq,
         int(st.index),
         round(st.timestamp_s, 6),
-        round(st.timestamp_s + clock_offset_s, 6),
+        round(st.time_unix, 6),
         round(st.latency_ms, 3),
         body_pose("head", st.T_world_head, bodies.get("head")),
         body_pose("coil", st.T_world_coil, bodies.get("coil")),
@@ -472,6 +473,7 @@ def pulse_message(ev: StimulationEvent, seq: int, target_id: str | None) -> Puls
         SCHEMA,
         seq,
         round(ev.time_s, 6),
+        0.0 if ev.time_unix is None else round(ev.time_unix, 6),
         ev.label,
         bool(ev.on_target),
         relative_pose(ev.T_head_coil, ev.cov_head_coil),

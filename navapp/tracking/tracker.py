@@ -1,10 +1,11 @@
-"""The per-frame tracking pipeline: images of one frame set in, body poses out.
+"""The tracking stage: grey images of one frame set in, the pose of every body out.
 
-Per camera (in worker threads; OpenCV and the AprilTag library release the GIL):
-decode, detect, per-tag IPPE pose. Then, for every body, one joint estimate from
-all its tags in all cameras. Detection is searched only in windows around where
-each tag of a tracked body is predicted to be; full frames are searched only
-for a camera while some body is lost.
+Body-agnostic: it knows tagged rigid bodies, not heads or coils (the coil in the head,
+and everything after it, is ``navapp.pipeline``). Per camera, in worker threads (OpenCV
+and the AprilTag library release the GIL): detect, per-tag IPPE pose. Then, for every
+body, one joint estimate from all its tags in all cameras. Detection is searched only in
+windows around where each tag of a tracked body is predicted to be; full frames are
+searched only for a camera while some body is lost.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np
 
 from navapp.config import CameraModel, Rig
 from navapp.geometry import inv_T, project_points, tag_corners_tag
-from navapp.tracking.body_pose import BodyPose, fuse_joint, fuse_paper, relative_pose
+from navapp.tracking.body_pose import BodyPose, fuse_joint, fuse_paper
 from navapp.tracking.detect import Roi, TagDetection, TagDetector, make_detector
 from navapp.tracking.refine import refine_tag, refined_view
 from navapp.tracking.tag_pose import TagView, estimate_tag_pose
@@ -58,8 +59,6 @@ class FrameResult:
     timestamp_s: float
     bodies: dict[str, BodyPose | None]
     cameras: dict[str, CameraResult]
-    T_head_coil: np.ndarray | None = None
-    cov_head_coil: np.ndarray | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)
 
     def T_world(self, body: str) -> np.ndarray | None:
@@ -217,12 +216,8 @@ class Tracker:
             n for n, p in bodies.items() if p is None or p.n_views <= REFINE_MAX_VIEWS
         }
         self._frames_seen += 1
-        T_hc = cov_hc = None
-        head, coil = bodies.get("head"), bodies.get("coil")
-        if head is not None and coil is not None:
-            T_hc, cov_hc = relative_pose(head, coil)
         timings = {"fuse_ms": 1000 * (time.perf_counter() - t0)}
-        return FrameResult(frame, timestamp_s, bodies, cams, T_hc, cov_hc, timings)
+        return FrameResult(frame, timestamp_s, bodies, cams, timings)
 
     def process(
         self,

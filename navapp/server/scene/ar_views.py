@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 import simplejpeg
 
-from navapp.cameras.frames import now_s
-from navapp.server.live import NavState
+from navapp.clock import now_s
+from navapp.pipeline import NavState
 from navapp.server.scene.ar import VirtualCamera, Warper, virtual_camera, viser_camera_pose
 from navapp.server.scene.bodies import BodyNodes
 from navapp.server.scene.clients import ClientView, ClientViews

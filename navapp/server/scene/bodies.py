@@ -15,10 +15,10 @@ import numpy as np
 import trimesh
 import viser
 
-from navapp.cameras.frames import now_s
+from navapp.clock import now_s
 from navapp.config import CameraModel, Rig
 from navapp.geometry import quat_wxyz_from_R
-from navapp.server.live import NavState
+from navapp.pipeline import NavState
 from navapp.server.scene.framing import INITIAL_FOV_RAD, head_extent, initial_eye
 from navapp.server.service.app import NavApp
 

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from navapp.server.live import NavState
+from navapp.pipeline import NavState
 from navapp.server.scene.clients import VIEW_3D, ClientViews
 from navapp.server.scene.framing import framing_distance_m
 from navapp.server.scene.notify import guarded

@@ -10,9 +10,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from navapp.cameras.frames import now_s
+from navapp.clock import now_s
 from navapp.guidance import guidance_markdown
-from navapp.server.live import NavState
+from navapp.pipeline import NavState
 from navapp.server.scene.calibration_panel import CalibrationPanel
 from navapp.server.scene.camera_views import CAMERA_VIEWS
 from navapp.server.scene.notify import guarded, notify

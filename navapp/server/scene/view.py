@@ -23,8 +23,8 @@ from typing import Any
 import numpy as np
 import viser
 
-from navapp.cameras.frames import now_s
-from navapp.server.live import NavState
+from navapp.clock import now_s
+from navapp.pipeline import NavState
 from navapp.server.scene.ar_views import ARViews
 from navapp.server.scene.bodies import BodyNodes
 from navapp.server.scene.camera_views import CameraViews

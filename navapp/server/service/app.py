@@ -29,12 +29,13 @@ import numpy as np
 
 from navapp.anatomy import Anatomy, AnatomyError, RegistrationError, refine_icp, register_fiducials
 from navapp.calibration.pivot import digitize_point
-from navapp.cameras.frames import FrameSet, now_s
 from navapp.cameras.live_recording import LiveRecorder
+from navapp.clock import SESSION_CLOCK, SessionClock
 from navapp.config import CameraModel, Rig, RigError, load_rig, rig_to_dict
+from navapp.frames import FrameSet
 from navapp.geometry import inv_T
 from navapp.memory import release_periodically
-from navapp.server.live import LiveNavigator, NavState, mri_ray
+from navapp.pipeline import NavigationPipeline, NavState, mri_ray
 from navapp.server.service.calibrate import CalibrationSteps
 from navapp.server.service.errors import AppError, NotFoundError
 from navapp.server.service.latency import LatencyLog, LoopLag
@@ -118,7 +119,11 @@ class NavApp:
         rig_files: Iterable[str | Path] = (),
         workers: int = 3,
         max_target_offset_mm: float = MAX_TARGET_OFFSET_MM,
+        clock: SessionClock = SESSION_CLOCK,
     ) -> None:
+        # The one session clock: the source's frame stamps, pulses and the journal's wall
+        # time all come from it (a test that passes its own also stamps its frames on it).
+        self.clock = clock
         self.source = source
         self.max_target_offset_mm = max_target_offset_mm
         self.rig = source.rig
@@ -140,14 +145,16 @@ class NavApp:
         self.listeners: list[Callable[[str], None]] = []  # "targets", "registration", "pulse"
         self.loop: asyncio.AbstractEventLoop | None = None
         self.frames_tracked = 0
-        self.started_s = now_s()
+        self.started_s = clock.now_s()
         self.errors: deque[str] = deque(maxlen=50)
         self.session_dir = Path(session_dir) if session_dir else None
         # The journal of targets, registration and pulses (in memory without a folder).
-        self.session = Session(self.session_dir)
+        self.session = Session(self.session_dir, clock=clock.now_unix)
         if self.session_dir is not None:
             self.rig = self._calibrated_rig() or self.rig
-        self.navigator = LiveNavigator(self.rig, anatomy, T_head_mri, executor=self.pool)
+        self.navigator = NavigationPipeline(
+            self.rig, anatomy, T_head_mri, executor=self.pool, clock=clock
+        )
         if self.session_dir is not None:  # the folder keeps the rig and calibrations used
             warning = self.session.use_rig(rig_to_dict(self.rig), rig_files)
             if warning:  # said once on stderr at start (launch) and in the status errors
@@ -263,6 +270,8 @@ class NavApp:
             self.frames_tracked += 1
             self.latency.add("tracked", state.latency_ms)
             self.states.publish(state)
+            if self.recorder is not None:
+                self.recorder.offer_state(state)  # its poses.jsonl line; never blocks
 
     # ---- thread hand-off --------------------------------------------------------------
     def call_soon(self, fn: Callable, *args: Any) -> None:
@@ -522,8 +531,9 @@ class NavApp:
         label = checked_text(label, "label", MAX_PULSE_LABEL_CHARS)
         st = self.state
         target = self.targets.get(self.active_id) if self.active_id else None
+        t_s = self.clock.now_s()
         ev = stimulation_event(
-            now_s() - self.started_s,
+            t_s,
             self.anatomy,
             None if st is None else st.T_head_coil,
             self.navigator.T_head_mri,
@@ -531,6 +541,7 @@ class NavApp:
             None if st is None else st.cov_head_coil,
             on_target=None if st is None else st.on_target,
             label=label,
+            time_unix=self.clock.unix(t_s),
         )
         self.session.pulse(ev)
         self.pulses.append(ev)
@@ -710,7 +721,7 @@ class NavApp:
             if st is not None
             else {b: {"name": b, "tracked": False} for b in self.rig.bodies}
         )
-        uptime = now_s() - self.started_s
+        uptime = self.clock.now_s() - self.started_s
         return {
             "ok": True,
             "source": getattr(self.source, "kind", type(self.source).__name__),

@@ -41,8 +41,8 @@ from navapp.calibration.intrinsics import (
     Image,
     calibrate_intrinsics,
 )
-from navapp.cameras.frames import FrameSet
 from navapp.config import CameraModel, Rig
+from navapp.frames import FrameSet
 from navapp.server.service.errors import AppError
 from navapp.tracking.detect import TagDetector, make_detector
 

@@ -29,10 +29,11 @@ import numpy as np
 import simplejpeg
 
 from navapp.cameras.browser import BrowserCameras, DeviceCamera, UploadError
-from navapp.cameras.frames import CameraFrame, now_s
+from navapp.clock import now_s
 from navapp.config import Rig
+from navapp.frames import CameraFrame, FrameError
 from navapp.geometry import as_list, inv_T, project_points
-from navapp.server.live import NavState
+from navapp.pipeline import NavState
 from navapp.server.service.views import (
     BRAIN_ALPHA,
     STIM_BGR,
@@ -134,9 +135,9 @@ class DeviceTracker:
         """Track one frame (worker thread): pose from the head tags, then the overlay."""
         t0 = time.perf_counter()
         try:  # the header was checked on arrival; a body cut short or corrupt fails here
-            gray = simplejpeg.decode_jpeg(frame.jpeg, colorspace="GRAY")[..., 0]
-        except ValueError as e:
-            raise UploadError(f"body: not a decodable JPEG ({e})") from None
+            gray = frame.gray("body")  # the one decoder (navapp/frames.py), as for the rig
+        except FrameError as e:
+            raise UploadError(str(e)) from None
         name = self.dev.name
         res = self.tracker.process({name: gray}, self.index, frame.timestamp_s)
         T_cam_head = res.T_world("head")

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 from navapp.geometry import inv_T, project_points
-from navapp.server.live import NavState
+from navapp.pipeline import NavState
 
 STIM_BGR = (0, 120, 255)
 TARGET_BGR = (255, 140, 60)

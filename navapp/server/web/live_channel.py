@@ -13,14 +13,12 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
-import time
 from typing import Any
 
 from aiohttp import web
 
-from navapp.cameras.frames import now_s
 from navapp.guidance import FRESH_S, pulse_summary
-from navapp.server.live import NavState
+from navapp.pipeline import NavState
 from navapp.server.service.app import NavApp
 
 MAX_EVENTS = 32
@@ -33,12 +31,12 @@ def state_message(app: NavApp, st: NavState) -> dict:
         **st.guidance.to_json(),
         "pulses": pulse_summary(app.pulses),
         "frames_tracked": app.frames_tracked,
-        "sent_unix": time.time(),
+        "sent_unix": app.clock.now_unix(),
     }
 
 
 def event_message(app: NavApp, what: str) -> dict:
-    msg: dict[str, Any] = {"type": "event", "what": what, "sent_unix": time.time()}
+    msg: dict[str, Any] = {"type": "event", "what": what, "sent_unix": app.clock.now_unix()}
     if what == "targets":
         msg["targets"] = app.targets_json()
     elif what == "pulse":
@@ -53,7 +51,7 @@ def hello_message(app: NavApp) -> dict:
         "cameras": app.rig.camera_names,
         "targets": app.targets_json(),
         "pulses": pulse_summary(app.pulses),
-        "sent_unix": time.time(),
+        "sent_unix": app.clock.now_unix(),
     }
 
 
@@ -93,7 +91,7 @@ async def live_socket(request: web.Request, app: NavApp) -> web.WebSocketRespons
             if state_task in done:
                 st, state_task = state_task.result(), None
                 await ws.send_str(json.dumps(state_message(app, st)))
-                app.latency.add("live_sent", 1000.0 * (now_s() - st.timestamp_s))
+                app.latency.add("live_sent", 1000.0 * (app.clock.now_s() - st.timestamp_s))
     except (ConnectionResetError, RuntimeError):
         pass
     finally:

@@ -1,10 +1,20 @@
-"""One live navigation step per frame set: track, then ``navapp.navigation.Navigator``
-(filter, stimulation point, uncertainty: the same stage ``navapp track`` uses offline),
-then guidance and the on-target state.
+"""The one navigation pipeline: a frame set in, one ``NavState`` out.
 
-Pure of IO and of asyncio so the app can run it in a worker thread and tests can call it
-directly. ``NavState`` is what every publisher (scene, views, JSON status, the streams of
-issue 5) reads: frozen, timestamped, and "not tracked" is None.
+``NavigationPipeline.step`` runs every stage of a frame set, in this order, with the same
+code wherever the frames come from:
+
+    decode        navapp.frames (FrameSet.decode / decode_gray: truncated, corrupt, wrong size)
+    track         navapp.tracking.Tracker: the pose of every tagged body (body-agnostic)
+    coil in head  navapp.navigation.coil_in_head
+    filter        navapp.navigation.Navigator: the stillness filter
+    stimulation   the same Navigator: the point on the cortex and its uncertainty
+    guidance      navapp.targeting.guidance_errors, OnTargetMonitor, navapp.guidance
+
+``navapp track`` (``navapp.offline``), the live app (``NavApp``, on its tracking thread), the
+terminal demo and the benchmarks all call it, and the streams, pages, recorder and
+``poses.jsonl`` (``navapp.poses_jsonl``) read its ``NavState``, so a recording re-tracked
+offline gives exactly what was shown live. Pure of IO and asyncio: it runs in a worker
+thread, and a test can call it on frames of its own.
 """
 
 from __future__ import annotations
@@ -16,10 +26,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from navapp.anatomy import Anatomy
-from navapp.cameras.frames import FrameSet, now_s
+from navapp.clock import SESSION_CLOCK, SessionClock
 from navapp.config import Rig
+from navapp.frames import DecodedFrames, FrameSet
 from navapp.guidance import GuidanceView, LostClock, guidance_view, missing
-from navapp.navigation import Navigator
+from navapp.navigation import Navigator, coil_in_head
 from navapp.targeting import (
     GuidanceErrors,
     OnTargetMonitor,
@@ -29,6 +40,7 @@ from navapp.targeting import (
     Target,
     guidance_errors,
 )
+from navapp.tracking.detect import TagDetector
 from navapp.tracking.tracker import FrameResult, Tracker
 
 
@@ -74,17 +86,24 @@ class BodyStatus:
 
 @dataclass(frozen=True, eq=False)
 class NavState:
-    """Everything known after one frame set (world and head frames, metres)."""
+    """Everything known after one frame set (world and head frames, metres).
+
+    Times are on the session clock (``navapp.clock``) live; offline, ``timestamp_s`` is
+    the recording's own (``frames.csv``)."""
 
     index: int
-    timestamp_s: float  # capture time of the frame set (session clock)
-    tracked_s: float  # when this state was ready (session clock)
+    timestamp_s: float  # capture time of the frame set
+    time_unix: float  # the same instant as Unix time
+    tracked_s: float  # when this state was ready
     frameset: FrameSet
-    result: FrameResult
+    result: FrameResult  # the tracker's raw body poses and per-camera detections
     T_world_head: np.ndarray | None
-    T_world_coil: np.ndarray | None
+    T_world_coil: np.ndarray | None  # T_world_head @ T_head_coil, else the coil's own pose
     T_head_coil: np.ndarray | None  # filtered (stillness filter)
     cov_head_coil: np.ndarray | None
+    T_head_coil_raw: np.ndarray | None  # this frame's own estimate
+    cov_head_coil_raw: np.ndarray | None
+    frames_averaged: int  # measurements in the filter's fit (0: coil not in the head)
     T_head_mri: np.ndarray
     stim: StimulationPoint | None
     uncertainty: StimulationUncertainty | None
@@ -117,21 +136,27 @@ class NavState:
         }
 
 
-class LiveNavigator:
-    """Stateful per-frame pipeline: Tracker -> Navigator (filter, stimulation) -> guidance."""
+class NavigationPipeline:
+    """Stateful per-frame pipeline: decode -> Tracker -> coil in head -> Navigator (filter,
+    stimulation point) -> guidance and the on-target state."""
 
     def __init__(
         self,
         rig: Rig,
-        anatomy: Anatomy,
+        anatomy: Anatomy | None = None,
         T_head_mri: np.ndarray | None = None,
+        *,
+        detector: str | TagDetector = "apriltag",
+        fusion: str = "joint",
+        use_roi: bool = True,
+        filter_still: bool = True,
         executor: Executor | None = None,
         thresholds: OnTargetThresholds | None = None,
+        clock: SessionClock = SESSION_CLOCK,
     ) -> None:
-        self.rig = rig
-        self.anatomy = anatomy
-        self.tracker = Tracker(rig, executor=executor)
-        self.nav = Navigator(anatomy, None if T_head_mri is None else np.asarray(T_head_mri, float))
+        self.tracker = Tracker(rig, detector, fusion, use_roi, executor)
+        self.nav = Navigator(anatomy, T_head_mri, filter_still)
+        self.clock = clock
         # The limits of a target without its own (the demo widens the gap band).
         self.default_thresholds = thresholds or OnTargetThresholds()
         self.monitor = OnTargetMonitor(self.default_thresholds)
@@ -139,8 +164,20 @@ class LiveNavigator:
         self._target_id: str | None = None
 
     @property
+    def rig(self) -> Rig:
+        return self.tracker.rig
+
+    @property
+    def anatomy(self) -> Anatomy | None:
+        return self.nav.anatomy
+
+    @property
     def T_head_mri(self) -> np.ndarray:
         return self.nav.T_head_mri
+
+    @T_head_mri.setter
+    def T_head_mri(self, T: np.ndarray) -> None:
+        self.nav.T_head_mri = np.asarray(T, float)
 
     def thresholds_for(self, target: Target | None) -> OnTargetThresholds:
         """The on-target limits of ``target``: its own, else the defaults."""
@@ -157,39 +194,28 @@ class LiveNavigator:
         self.monitor.thresholds = self.thresholds_for(target)
 
     def use_rig(self, rig: Rig) -> None:
-        """Track with a recalibrated rig (call between steps, on the tracking thread): a new
+        """Track with a recalibrated rig (call between steps, on the stepping thread): a new
         tracker with the same detector; the coil filter and on-target state carry on."""
         old = self.tracker
-        self.tracker = Tracker(
-            rig, detector=old.detector, fusion=old.fusion, use_roi=old.use_roi,
-            executor=old.executor, refine=old.refine,
-        )  # fmt: skip
-        self.rig = rig
+        self.tracker = Tracker(rig, old.detector, old.fusion, old.use_roi, old.executor, old.refine)
 
-    @T_head_mri.setter
-    def T_head_mri(self, T: np.ndarray) -> None:
-        self.nav.T_head_mri = np.asarray(T, float)
-
-    def step(self, fs: FrameSet, target: Target | None, target_id: str | None) -> NavState:
+    def step(
+        self,
+        fs: FrameSet,
+        target: Target | None = None,
+        target_id: str | None = None,
+        *,
+        decoded: DecodedFrames | None = None,
+    ) -> NavState:
+        """Run every stage on one frame set. ``decoded``: its images already decoded by
+        ``FrameSet.decode`` or ``navapp.frames.decode_gray`` (``navapp track`` decodes a
+        few frames ahead on its workers); otherwise they are decoded here."""
         t0 = time.perf_counter()
-        images = {}
-        errors = fs.errors()
-        for cam in self.rig.camera_names:
-            try:
-                images[cam] = fs.gray(cam)
-            except ValueError as e:  # a corrupt JPEG: this camera only
-                images[cam] = None
-                errors[cam] = f"undecodable frame ({e})"
-            if images[cam] is not None:
-                model = self.rig.camera(cam)
-                h, w = images[cam].shape[:2]
-                if (w, h) != (model.width, model.height):
-                    errors[cam] = f"frame is {w}x{h}, calibrated for {model.width}x{model.height}"
-                    images[cam] = None
-            elif cam not in errors:
-                errors[cam] = "no frame"
-        res = self.tracker.process(images, fs.index, fs.timestamp_s, errors)
-        nf = self.nav.update(res)
+        if decoded is None:
+            decoded = fs.decode(self.rig.cameras)
+        res = self.tracker.process(decoded.images, fs.index, fs.timestamp_s, decoded.errors)
+        T_hc_raw, cov_raw = coil_in_head(res)
+        nf = self.nav.update(T_hc_raw, cov_raw, fs.timestamp_s)
         T_hc, cov, stim, unc = nf.T_head_coil, nf.cov_head_coil, nf.stim, nf.stim_uncertainty
         self.follow(target, target_id)
         err = None if target is None else guidance_errors(target, T_hc, stim, self.T_head_mri)
@@ -198,34 +224,14 @@ class LiveNavigator:
         T_wc = res.T_world("coil")
         if T_wh is not None and T_hc is not None:
             T_wc = T_wh @ T_hc  # show the filtered coil, consistent with the stimulation point
-        cams = {}
-        for name, cr in res.cameras.items():
-            if cr.error is not None or cr.search == "none":
-                state = "no frame"
-            else:
-                state = "tracking" if cr.detections else "no tags"
-            tags = tuple(sorted(d.tag_id for d in cr.detections))
-            cams[name] = CameraStatus(name, state, cr.error, tags, cr.search)
-        bodies = {}
-        for name in self.rig.bodies:
-            p = res.bodies.get(name)
-            if p is None:
-                bodies[name] = BodyStatus(name, False)
-            else:
-                bodies[name] = BodyStatus(
-                    name,
-                    True,
-                    tuple(p.tags),
-                    tuple(p.cameras),
-                    float(p.residual_px),
-                    p.sigma_translation_mm,
-                    p.sigma_rotation_deg,
-                )
+        cams = _camera_status(res)
+        bodies = _body_status(self.rig, res)
+        time_unix = self.clock.unix(fs.timestamp_s)
         view = guidance_view(
             frame=fs.index,
             timestamp_s=fs.timestamp_s,
-            time_unix=time.time() - (now_s() - fs.timestamp_s),
-            tracked_unix=time.time(),
+            time_unix=time_unix,
+            tracked_unix=self.clock.now_unix(),
             target=target,
             target_id=target_id,
             errors=err,
@@ -245,17 +251,20 @@ class LiveNavigator:
             cameras={k: c.state for k, c in cams.items()},
             bodies={k: b.tracked for k, b in bodies.items()},
         )
-        ms = 1000 * (time.perf_counter() - t0)
-        return NavState(
+        return NavState(  # in field order
             fs.index,
             fs.timestamp_s,
-            now_s(),
+            time_unix,
+            self.clock.now_s(),
             fs,
             res,
             T_wh,
             T_wc,
             T_hc,
             cov,
+            T_hc_raw,
+            cov_raw,
+            nf.frames_averaged,
             self.T_head_mri,
             stim,
             unc,
@@ -265,9 +274,40 @@ class LiveNavigator:
             on,
             cams,
             bodies,
-            ms,
+            1000 * (time.perf_counter() - t0),
             view,
         )
+
+
+def _camera_status(res: FrameResult) -> dict[str, CameraStatus]:
+    cams = {}
+    for name, cr in res.cameras.items():
+        if cr.error is not None or cr.search == "none":
+            state = "no frame"
+        else:
+            state = "tracking" if cr.detections else "no tags"
+        tags = tuple(sorted(d.tag_id for d in cr.detections))
+        cams[name] = CameraStatus(name, state, cr.error, tags, cr.search)
+    return cams
+
+
+def _body_status(rig: Rig, res: FrameResult) -> dict[str, BodyStatus]:
+    bodies = {}
+    for name in rig.bodies:
+        p = res.bodies.get(name)
+        if p is None:
+            bodies[name] = BodyStatus(name, False)
+        else:
+            bodies[name] = BodyStatus(
+                name,
+                True,
+                tuple(p.tags),
+                tuple(p.cameras),
+                float(p.residual_px),
+                p.sigma_translation_mm,
+                p.sigma_rotation_deg,
+            )
+    return bodies
 
 
 def world_from_mri(state: NavState) -> np.ndarray | None:
