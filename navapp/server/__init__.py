@@ -6,7 +6,7 @@
 - ``web/``: the aiohttp front door (routes, guard, the viser proxy and seal, the live
   channel), which imports the service and the scene it serves.
 
-``live.py`` is the per-frame navigation the service runs, ``launch.py`` assembles the
-parts for ``navapp demo`` and ``navapp run``, and ``viser_private.py`` holds every use of
-viser's private internals.
+The per-frame navigation the service runs is the core's ``navapp.pipeline``;
+``launch.py`` assembles the parts for ``navapp demo`` and ``navapp run``, and
+``viser_private.py`` holds every use of viser's private internals.
 """
