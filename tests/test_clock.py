@@ -13,7 +13,7 @@ from navapp.anatomy import Anatomy
 from navapp.clock import SessionClock
 from navapp.frames import FrameSet
 from navapp.pipeline import NavigationPipeline
-from navapp.server.app import NavApp
+from navapp.server.service.app import NavApp
 from navapp.session import JOURNAL, Session, decode_record
 from navapp.sim.scene import SimScene
 from navapp.streams import igtl, unity

@@ -18,7 +18,7 @@ from navapp.cli import main
 from navapp.frames import CameraFrame, FrameSet
 from navapp.pipeline import NavigationPipeline
 from navapp.poses_jsonl import pose_record
-from navapp.server.app import NavApp
+from navapp.server.service.app import NavApp
 from navapp.sim import simulate
 
 FRAMES = 10
