@@ -41,6 +41,10 @@ CORE = (
     "navapp.targeting",
     "navapp.guidance",
     "navapp.navigation",
+    "navapp.clock",
+    "navapp.frames",
+    "navapp.pipeline",
+    "navapp.poses_jsonl",
 )
 CORE_WITH_FILES = (
     "navapp.atomicio",

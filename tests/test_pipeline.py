@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 
 from navapp.anatomy import Anatomy
-from navapp.cameras.recording import Recording
 from navapp.cli import main
 from navapp.frames import CameraFrame, FrameSet
 from navapp.pipeline import NavigationPipeline
 from navapp.poses_jsonl import pose_record
+from navapp.recording import Recording
 from navapp.server.service.app import NavApp
 from navapp.sim import simulate
 
