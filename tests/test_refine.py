@@ -9,16 +9,17 @@ import pytest
 from navapp.geometry import inv_T, transform_points
 from navapp.sim import SimScene, get_params
 from navapp.tracking.detect import make_detector
-from navapp.tracking.refine import edge_model, refine_tag
+from navapp.tracking.refine import MIN_SHIFT_PX, edge_model, refine_tag, refined_view
 from navapp.tracking.tag_pose import estimate_tag_pose
 
 BEHIND_TAG = np.array([0.0, 0.0, -0.05])  # a point 5 cm behind a tag, like a coil's centre
 
 
-def _errors(scene: SimScene, frames) -> tuple[list, list, list]:
+def _errors(scene: SimScene, frames) -> tuple[list, list, list, list]:
+    """Errors 5 cm behind each tag: detector corners, edge fit, the tracker's choice; shifts."""
     det = make_detector("apriltag", scene.rig.tag_index().keys())
     tags = scene.rig.tag_index()
-    corner_err, edge_err, shifts = [], [], []
+    corner_err, edge_err, chosen_err, shifts = [], [], [], []
     for f in frames:
         images = scene.render(f)
         truth = scene.state(f).T_world_body
@@ -36,8 +37,14 @@ def _errors(scene: SimScene, frames) -> tuple[list, list, list]:
                     np.linalg.norm(transform_points(v.T_cam_tag, BEHIND_TAG) - p_true)
                 )
                 edge_err.append(np.linalg.norm(transform_points(r.T_cam_tag, BEHIND_TAG) - p_true))
+                chosen = v
+                if abs(r.shift_px) >= MIN_SHIFT_PX:
+                    chosen = refined_view(v, r, tag.size_m, cam.K, cam.dist)
+                chosen_err.append(
+                    np.linalg.norm(transform_points(chosen.T_cam_tag, BEHIND_TAG) - p_true)
+                )
                 shifts.append(r.shift_px)
-    return corner_err, edge_err, shifts
+    return corner_err, edge_err, chosen_err, shifts
 
 
 def test_edge_model_follows_the_tag_frame():
@@ -51,11 +58,15 @@ def test_edge_model_follows_the_tag_frame():
 
 
 @pytest.mark.timeout(300)
-def test_refinement_is_no_worse_on_clean_images():
+def test_clean_images_keep_the_detector_corners():
+    """No edge shift on a clean image: AprilTag 3.4's corners beat the edge fit, and stay."""
     scene = SimScene("static", seed=3)
-    corner, edge, shifts = _errors(scene, [0, 1])
+    corner, edge, chosen, shifts = _errors(scene, [0, 1])
     assert len(edge) >= 8
-    assert np.median(edge) <= 1.1 * np.median(corner)
+    assert np.max(np.abs(shifts)) < MIN_SHIFT_PX
+    assert np.median(corner) < np.median(edge)
+    assert np.median(chosen) <= 1.1 * np.median(corner)
+    assert np.median(chosen) < 0.1e-3
     assert abs(np.median(shifts)) < 0.08
 
 
@@ -65,7 +76,8 @@ def test_clipped_whites_are_corrected():
     params = get_params("static")
     params = replace(params, lighting=replace(params.lighting, exposure=1.9))
     scene = SimScene(params, seed=3)
-    corner, edge, shifts = _errors(scene, [0, 1])
+    corner, edge, chosen, shifts = _errors(scene, [0, 1])
     assert len(edge) >= 8
     assert np.median(shifts) < -0.05  # whites clip: edges move into the black
     assert np.median(edge) < 0.6 * np.median(corner)
+    assert np.median(chosen) < 0.6 * np.median(corner)

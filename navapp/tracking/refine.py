@@ -38,6 +38,15 @@ CENTROID_HALF_PX = 1.75  # the slope of a step blurred by ~1 px lies within this
 MIN_CELL_PX = 4.0  # below this a cell is too small for its edges to be measured
 ITERATIONS = 3
 MIN_STEP_DN = 20.0  # an edge fainter than this (grey levels) is not measured
+# The refined pose replaces the detector's only where the refinement measured an edge
+# shift at least this large (px, black to white): clipped whites or ink bleed, which bias
+# corners by up to millimetres (0.77 mm at 1.4x exposure, tests/test_refine.py). On clean
+# images the shift is under 0.01 px and AprilTag 3.4's corners are the better estimate
+# (0.04 mm against the edge fit's 0.15 mm 5 cm behind the tag; on the independent
+# renderer 0.07 against 0.25 mm at the coil's +20 mm point). On the `paper` preset the
+# views with shifts under 0.03 px had better corners, those above 0.06 px a better fit;
+# in the tracker 0.06 gave the better median there (+20 mm point 0.035 mm against 0.063).
+MIN_SHIFT_PX = 0.06
 MAX_EDGE_RMS_PX = 0.3  # worse fits (dark, noisy, blurred tags) keep the detector's corners
 MAX_CORNER_MOVE_PX = 1.0
 SAMPLES_PER_INDEPENDENT = 3.0
@@ -288,3 +297,11 @@ def refined_view(view: TagView, r: RefinedTag, size_m: float, K, dist) -> TagVie
         sd,
         corner_sigma_px=r.corner_sigma_px,
     )
+
+
+def refine_view(image: np.ndarray, view: TagView, size_m: float, K, dist) -> TagView:
+    """The refined view where the edges show a shift (``MIN_SHIFT_PX``), else ``view``."""
+    r = refine_tag(image, view, size_m, K, dist)
+    if r is None or abs(r.shift_px) < MIN_SHIFT_PX:
+        return view
+    return refined_view(view, r, size_m, K, dist)

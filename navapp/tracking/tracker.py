@@ -20,7 +20,7 @@ from navapp.config import CameraModel, Rig
 from navapp.geometry import inv_T, project_points, tag_corners_tag
 from navapp.tracking.body_pose import BodyPose, fuse_joint, fuse_paper
 from navapp.tracking.detect import Roi, TagDetection, TagDetector, make_detector
-from navapp.tracking.refine import refine_tag, refined_view
+from navapp.tracking.refine import refine_view
 from navapp.tracking.tag_pose import TagView, estimate_tag_pose
 
 FACING_LIMIT_DEG = 85.0  # tags seen more edge-on than this are not searched for
@@ -164,9 +164,7 @@ class Tracker:
             if v is None:
                 continue
             if self.refine and body in self._refine_bodies:
-                r = refine_tag(image, v, tag.size_m, cam.K, cam.dist)
-                if r is not None:
-                    v = refined_view(v, r, tag.size_m, cam.K, cam.dist)
+                v = refine_view(image, v, tag.size_m, cam.K, cam.dist)
             views.append(v)
         return CameraResult(
             camera,
