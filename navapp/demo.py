@@ -14,7 +14,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from navapp.frames import CameraFrame, FrameSet
-from navapp.geometry import inv_T, rotation_error_deg, transform_points
+from navapp.geometry import inv_T, pose_sigma_mm_deg, rotation_error_deg, transform_points
 from navapp.pipeline import NavigationPipeline
 
 POINT_20MM_COIL = np.array([0.0, 0.0, 0.02])
@@ -54,7 +54,7 @@ def run_terminal_demo(frames: int = 90, seed: int = 1, preset: str = "paper") ->
             )
             errors.append(err)
             xyz = " ".join(f"{v:8.2f}" for v in 1000 * T[:3, 3])
-            sigma = 1000 * np.sqrt(np.trace(st.cov_head_coil[3:, 3:]))
+            sigma = pose_sigma_mm_deg(st.cov_head_coil)[0]
             print(
                 f"{f:5d} | {head_tags:9} | {coil_cams:9} | {xyz} | {err:6.3f} | "
                 f"{rotation_error_deg(T[:3, :3], T_true[:3, :3]):11.3f} | {sigma:8.3f} | {ms:8.1f}"

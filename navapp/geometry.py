@@ -171,27 +171,69 @@ def tag_corners_tag(size_m: float) -> Array:
     return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
 
 
-def distort_normalized(xy: Array, dist: Array) -> Array:
-    """OpenCV's lens model on normalised image points (..., 2).
+LENS_COEFFICIENTS = 14  # OpenCV's longest distortion vector
 
-    Supports 4, 5, 8, 12 or 14 coefficients (k1 k2 p1 p2 [k3 [k4 k5 k6 [s1..s4 [tx ty]]]]);
-    the tilt terms (tx, ty) must be zero.
+
+def distort_normalized(xy: Array, dist: Array) -> Array:
+    """OpenCV's lens model on normalised image points (..., 2) -> distorted (..., 2).
+
+    ``dist`` is one lens, shape (k,), or one lens per point, shape (..., k) broadcasting
+    against ``xy[..., 0]`` (say (n, k) for points (b, n, 2) of several cameras), with k in
+    0, 4, 5, 8, 12, 14: k1 k2 p1 p2 [k3 [k4 k5 k6 [s1..s4 [tx ty]]]], tilt terms zero.
     """
-    d = np.zeros(14)
-    dist = np.asarray(dist, dtype=float).ravel()
-    d[: len(dist)] = dist
-    if d[12] != 0.0 or d[13] != 0.0:
+    return _lens_polynomial(xy, dist, with_jacobian=False)[0]
+
+
+def distort_normalized_with_jacobian(xy: Array, dist: Array) -> tuple[Array, Array]:
+    """``distort_normalized`` and its derivative d(xd, yd)/d(x, y), shape (..., 2, 2).
+
+    Analytic for every lens, so the pose solvers need no finite differences.
+    """
+    xyd, J = _lens_polynomial(xy, dist, with_jacobian=True)
+    assert J is not None
+    return xyd, J
+
+
+def _lens_polynomial(xy: Array, dist: Array, with_jacobian: bool) -> tuple[Array, Array | None]:
+    """The one copy of OpenCV's radial, tangential and thin-prism polynomial."""
+    d = np.asarray(dist, dtype=float)
+    if d.shape[-1:] != (LENS_COEFFICIENTS,):
+        padded = np.zeros(d.shape[:-1] + (LENS_COEFFICIENTS,))
+        padded[..., : d.shape[-1]] = d
+        d = padded
+    if np.any(d[..., 12:]):
         raise ValueError("tilted sensor model (tauX, tauY) is not supported")
-    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = d[:12]
+    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = np.moveaxis(d[..., :12], -1, 0)
+    rational, prism = bool(np.any(d[..., 5:8])), bool(np.any(d[..., 8:12]))
     x = xy[..., 0]
     y = xy[..., 1]
     r2 = x * x + y * y
-    r4 = r2 * r2
-    r6 = r4 * r2
-    radial = (1 + k1 * r2 + k2 * r4 + k3 * r6) / (1 + k4 * r2 + k5 * r4 + k6 * r6)
-    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r4
-    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r4
-    return np.stack([xd, yd], axis=-1)
+    num = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6)) if rational else 1.0
+    radial = num / den
+    xy2 = 2 * x * y
+    xd = x * radial + p1 * xy2 + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + p2 * xy2
+    if prism:
+        xd = xd + r2 * (s1 + s2 * r2)
+        yd = yd + r2 * (s3 + s4 * r2)
+    xyd = np.stack([xd, yd], axis=-1)
+    if not with_jacobian:
+        return xyd, None
+    g = k1 + r2 * (2 * k2 + 3 * k3 * r2)  # d radial / d r2
+    if rational:
+        g = (g - radial * (k4 + r2 * (2 * k5 + 3 * k6 * r2))) / den
+    a = radial + 2 * x * x * g + 2 * p1 * y + 6 * p2 * x  # d xd / d x
+    b = xy2 * g + 2 * p1 * x + 2 * p2 * y  # d xd / d y
+    c = b  # d yd / d x
+    e = radial + 2 * y * y * g + 6 * p1 * y + 2 * p2 * x  # d yd / d y
+    if prism:
+        gx, gy = 2 * (s1 + 2 * s2 * r2), 2 * (s3 + 2 * s4 * r2)
+        a, b, c, e = a + x * gx, b + y * gx, c + x * gy, e + y * gy
+    J = np.stack(
+        [np.stack(np.broadcast_arrays(a, b), -1), np.stack(np.broadcast_arrays(c, e), -1)], -2
+    )
+    return xyd, J
 
 
 def project_points(K: Array, dist: Array, T_cam_world: Array, p_world: Array) -> Array:
@@ -209,36 +251,28 @@ def project_points(K: Array, dist: Array, T_cam_world: Array, p_world: Array) ->
 
 
 def project_cam_points_with_jacobian(
-    fx: Array, fy: Array, cx: Array, cy: Array, dist5: Array, p_cam: Array
+    fx: Array, fy: Array, cx: Array, cy: Array, dist: Array, p_cam: Array
 ) -> tuple[Array, Array]:
     """Pixels (n, 2) of camera-frame points (n, 3) and d(pixel)/d(p_cam), shape (n, 2, 3).
 
-    Per-point intrinsics (arrays of shape (n,), ``dist5`` (n, 5): k1 k2 p1 p2 k3) so
-    points of several cameras go through in one vectorised pass; analytic throughout.
+    Intrinsics per point (arrays of shape (n,), ``dist`` (n, k)) so points of several
+    cameras go through in one vectorised pass, or one camera's (scalars, ``dist`` (k,));
+    any lens of ``distort_normalized``; analytic throughout.
     """
-    z = p_cam[:, 2]
-    iz = 1.0 / z
-    x = p_cam[:, 0] * iz
-    y = p_cam[:, 1] * iz
-    k1, k2, p1, p2, k3 = dist5.T
-    r2 = x * x + y * y
-    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    d_radial = k1 + r2 * (2 * k2 + 3 * k3 * r2)
-    xy2 = 2 * x * y
-    xd = x * radial + p1 * xy2 + p2 * (r2 + 2 * x * x)
-    yd = y * radial + p1 * (r2 + 2 * y * y) + p2 * xy2
-    a = radial + 2 * x * x * d_radial + 2 * p1 * y + 6 * p2 * x  # d xd / d x
-    b = xy2 * d_radial + 2 * p1 * x + 2 * p2 * y  # d xd / d y  (= d yd / d x)
-    d = radial + 2 * y * y * d_radial + 6 * p1 * y + 2 * p2 * x  # d yd / d y
+    iz = 1.0 / p_cam[:, 2]
+    xy = p_cam[:, :2] * iz[:, None]
+    xyd, Jd = distort_normalized_with_jacobian(xy, dist)
+    x, y = xy[:, 0], xy[:, 1]
+    a, b, c, e = Jd[:, 0, 0], Jd[:, 0, 1], Jd[:, 1, 0], Jd[:, 1, 1]
     # d(x, y)/d p_cam = [[1/z, 0, -x/z], [0, 1/z, -y/z]]
-    J = np.empty((len(z), 2, 3))
+    J = np.empty((len(iz), 2, 3))
     J[:, 0, 0] = fx * a * iz
     J[:, 0, 1] = fx * b * iz
     J[:, 0, 2] = -fx * (a * x + b * y) * iz
-    J[:, 1, 0] = fy * b * iz
-    J[:, 1, 1] = fy * d * iz
-    J[:, 1, 2] = -fy * (b * x + d * y) * iz
-    uv = np.stack([fx * xd + cx, fy * yd + cy], axis=1)
+    J[:, 1, 0] = fy * c * iz
+    J[:, 1, 1] = fy * e * iz
+    J[:, 1, 2] = -fy * (c * x + e * y) * iz
+    uv = np.stack([fx * xyd[:, 0] + cx, fy * xyd[:, 1] + cy], axis=1)
     return uv, J
 
 
@@ -280,6 +314,18 @@ def pixel_rays_cam(K: Array, dist: Array, uv: Array) -> Array:
     xy = undistort_pixels(K, dist, uv)
     rays = np.column_stack([xy, np.ones(len(xy))])
     return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+
+def pose_sigma_mm_deg(cov: Array) -> tuple[float, float]:
+    """1-sigma translation (mm) and rotation (deg) of a 6x6 pose covariance.
+
+    ``cov`` is over ``[w (rad), v (m)]`` (docs/design.md, *Uncertainty*); each sigma is
+    the square root of its block's trace, round-off below zero read as zero.
+    """
+    c = np.asarray(cov, dtype=float)
+    translation_mm = 1000.0 * float(np.sqrt(max(np.trace(c[3:, 3:]), 0.0)))
+    rotation_deg = float(np.degrees(np.sqrt(max(np.trace(c[:3, :3]), 0.0))))
+    return translation_mm, rotation_deg
 
 
 def as_list(T: Array | None) -> list | None:

@@ -12,7 +12,7 @@ import json
 
 import numpy as np
 
-from navapp.geometry import as_list
+from navapp.geometry import as_list, pose_sigma_mm_deg
 from navapp.pipeline import NavState
 
 
@@ -20,10 +20,8 @@ def _sigma(cov: np.ndarray | None) -> dict | None:
     """1-sigma of a pose covariance over [w (rad), v (m)], in mm and deg."""
     if cov is None:
         return None
-    return {
-        "translation_mm": float(1000 * np.sqrt(max(np.trace(cov[3:, 3:]), 0.0))),
-        "rotation_deg": float(np.degrees(np.sqrt(max(np.trace(cov[:3, :3]), 0.0)))),
-    }
+    translation_mm, rotation_deg = pose_sigma_mm_deg(cov)
+    return {"translation_mm": translation_mm, "rotation_deg": rotation_deg}
 
 
 def pose_record(st: NavState, frame: int | None = None, timestamp_s: float | None = None) -> dict:

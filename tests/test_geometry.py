@@ -2,6 +2,7 @@
 
 import cv2
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -9,9 +10,12 @@ from navapp.geometry import (
     R_from_quat_wxyz,
     T_to_rvec_tvec,
     average_rotations,
+    distort_normalized,
     inv_T,
     look_at_T_world_cam,
     make_T,
+    pose_sigma_mm_deg,
+    project_cam_points_with_jacobian,
     project_points,
     quat_wxyz_from_R,
     rotation_error_deg,
@@ -114,6 +118,86 @@ def test_projection_matches_opencv_with_distortion(w, t):
     r, tv = T_to_rvec_tvec(T_cam_obj)
     cv, _ = cv2.projectPoints(pts, r, tv, K, dist)
     np.testing.assert_allclose(ours, cv.reshape(-1, 2), atol=1e-6)
+
+
+# Every length OpenCV takes; tilt terms (the last two of 14) stay zero, as navapp requires.
+lens = st.sampled_from([0, 4, 5, 8, 12, 14]).flatmap(
+    lambda k: st.lists(st.floats(-0.2, 0.2), min_size=k, max_size=k).map(
+        lambda d: np.array(d[:12] + [0.0] * (k - 12) if k > 12 else d, dtype=float)
+    )
+)
+
+
+@settings(max_examples=60, deadline=None)
+@given(lens, st.integers(0, 2**31 - 1))
+def test_lens_polynomial_matches_opencv_for_every_lens_length(dist, seed):
+    rng = np.random.default_rng(seed)
+    K = np.array([[rng.uniform(400, 2000), 0, rng.uniform(300, 1000)], [0, 0, 0], [0, 0, 1]])
+    K[1, 1], K[1, 2] = K[0, 0] * rng.uniform(0.98, 1.02), rng.uniform(200, 600)
+    p_cam = np.column_stack([rng.uniform(-0.5, 0.5, (30, 2)), np.ones(30)]) * rng.uniform(
+        0.2, 2.0, (30, 1)
+    )
+    ours = project_points(K, dist, np.eye(4), p_cam)
+    cv, _ = cv2.projectPoints(p_cam, np.zeros(3), np.zeros(3), K, dist if len(dist) else None)
+    np.testing.assert_allclose(ours, cv.reshape(-1, 2), atol=1e-7)
+
+
+@settings(max_examples=40, deadline=None)
+@given(lens, st.integers(0, 2**31 - 1))
+def test_projection_jacobian_matches_opencv_differences(dist, seed):
+    """The analytic d(pixel)/d(p_cam) against central differences of cv2.projectPoints."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[900.0, 0, 640], [0, 905.0, 360], [0, 0, 1]])
+    p_cam = np.column_stack([rng.uniform(-0.4, 0.4, (12, 2)), np.ones(12)]) * 0.5
+    uv, J = project_cam_points_with_jacobian(
+        K[0, 0], K[1, 1], K[0, 2], K[1, 2], np.tile(dist, (12, 1)), p_cam
+    )
+    d = dist if len(dist) else None
+    cv, _ = cv2.projectPoints(p_cam, np.zeros(3), np.zeros(3), K, d)
+    np.testing.assert_allclose(uv, cv.reshape(-1, 2), atol=1e-7)
+    h = 1e-6
+    for j in range(3):
+        e = np.zeros(3)
+        e[j] = h
+        plus, _ = cv2.projectPoints(p_cam + e, np.zeros(3), np.zeros(3), K, d)
+        minus, _ = cv2.projectPoints(p_cam - e, np.zeros(3), np.zeros(3), K, d)
+        numeric = (plus - minus).reshape(-1, 2) / (2 * h)
+        np.testing.assert_allclose(J[:, :, j], numeric, rtol=1e-5, atol=1e-3)
+
+
+def test_lens_per_point_equals_lens_per_camera():
+    """Points of two cameras in one pass give what each camera's own lens gives."""
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(-0.5, 0.5, (2, 6, 2))  # (batch, point, xy)
+    lens_a = np.array([0.1, -0.2, 0.001, 0.002, 0.05])
+    lens_b = np.array([-0.05, 0.1, 0.0, -0.001, 0.0, 0.01, 0.02, -0.01])
+    per_point = np.zeros((6, 14))
+    per_point[:3, :5], per_point[3:, :8] = lens_a, lens_b
+    both = distort_normalized(xy, per_point)
+    np.testing.assert_allclose(both[:, :3], distort_normalized(xy[:, :3], lens_a), atol=1e-15)
+    np.testing.assert_allclose(both[:, 3:], distort_normalized(xy[:, 3:], lens_b), atol=1e-15)
+
+
+def test_tilted_sensor_is_refused():
+    with pytest.raises(ValueError, match="tilted"):
+        distort_normalized(np.zeros((1, 2)), np.r_[np.zeros(12), 0.01, 0.0])
+
+
+@settings(max_examples=30)
+@given(st.lists(st.floats(1e-6, 1e-2), min_size=6, max_size=6), st.integers(0, 2**31 - 1))
+def test_pose_sigmas_are_root_traces_in_mm_and_deg(sd, seed):
+    """A diagonal covariance in its own axes, then rotated: the sigmas are invariant."""
+    sd = np.array(sd)
+    Q = np.linalg.qr(np.random.default_rng(seed).normal(size=(3, 3)))[0]
+    R6 = np.kron(np.eye(2), Q)
+    cov = R6 @ np.diag(sd**2) @ R6.T
+    t_mm, r_deg = pose_sigma_mm_deg(cov)
+    assert t_mm == pytest.approx(1000 * np.linalg.norm(sd[3:]), rel=1e-9)
+    assert r_deg == pytest.approx(np.degrees(np.linalg.norm(sd[:3])), rel=1e-9)
+
+
+def test_pose_sigmas_read_round_off_below_zero_as_zero():
+    assert pose_sigma_mm_deg(-1e-20 * np.eye(6)) == (0.0, 0.0)
 
 
 def test_undistort_inverts_projection():

@@ -45,7 +45,7 @@ from navapp.calibration.bundle import (
     spanning_tree,
 )
 from navapp.config import CameraModel, Rig, TagSpec
-from navapp.geometry import rotation_angle_rad
+from navapp.geometry import pose_sigma_mm_deg, rotation_angle_rad
 from navapp.recording import FrameError, FrameInfo, Recording
 from navapp.tracking.detect import TagDetection, TagDetector, make_detector
 from navapp.tracking.refine import refine_view
@@ -242,10 +242,9 @@ def solve_extrinsics(
     }
     counts = {n: int(np.sum(obs.cam == i)) for i, n in enumerate(names)}
     cov = adj.camera_cov
-    sigma_mm = {n: 1000 * float(np.sqrt(np.trace(cov[i, 3:, 3:]))) for i, n in enumerate(names)}
-    sigma_deg = {
-        n: float(np.degrees(np.sqrt(np.trace(cov[i, :3, :3])))) for i, n in enumerate(names)
-    }
+    sigmas = {n: pose_sigma_mm_deg(cov[i]) for i, n in enumerate(names)}
+    sigma_mm = {n: s[0] for n, s in sigmas.items()}
+    sigma_deg = {n: s[1] for n, s in sigmas.items()}
     rms = float(np.sqrt(np.mean(e2)))
     if rms > HIGH_RESIDUAL_PX:
         warnings.append(

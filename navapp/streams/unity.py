@@ -33,7 +33,7 @@ import numpy as np
 
 from navapp import __version__
 from navapp.errors import UserError
-from navapp.geometry import R_from_quat_wxyz, quat_wxyz_from_R
+from navapp.geometry import R_from_quat_wxyz, pose_sigma_mm_deg, quat_wxyz_from_R
 
 if TYPE_CHECKING:
     from navapp.pipeline import NavState
@@ -352,9 +352,7 @@ def _sigmas(cov: np.ndarray | None) -> tuple[float, float]:
     """RMS translation (mm) and rotation (deg) sigma of a 6x6 [rotation, translation] cov."""
     if cov is None:
         return 0.0, 0.0
-    c = np.asarray(cov, float)
-    t = 1000.0 * math.sqrt(max(float(np.trace(c[3:, 3:])), 0.0))
-    r = math.degrees(math.sqrt(max(float(np.trace(c[:3, :3])), 0.0)))
+    t, r = pose_sigma_mm_deg(cov)
     return _fin(t), _fin(r)
 
 

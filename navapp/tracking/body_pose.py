@@ -19,10 +19,12 @@ import numpy as np
 
 from navapp.config import BodySpec, CameraModel
 from navapp.geometry import (
+    LENS_COEFFICIENTS,
     average_rotations,
     distort_normalized,
     inv_T,
     make_T,
+    pose_sigma_mm_deg,
     project_cam_points_with_jacobian,
     rotation_angle_rad,
     so3_exp,
@@ -60,11 +62,11 @@ class BodyPose:
     @property
     def sigma_translation_mm(self) -> float:
         """1-sigma radius of the origin's position, mm (sqrt of the trace)."""
-        return float(1000.0 * np.sqrt(max(np.trace(self.cov[3:, 3:]), 0.0)))
+        return pose_sigma_mm_deg(self.cov)[0]
 
     @property
     def sigma_rotation_deg(self) -> float:
-        return float(np.degrees(np.sqrt(max(np.trace(self.cov[:3, :3]), 0.0))))
+        return pose_sigma_mm_deg(self.cov)[1]
 
 
 def right_perturb(T: np.ndarray, delta: np.ndarray) -> np.ndarray:
@@ -89,12 +91,10 @@ class _Problem:
     px: np.ndarray  # (n, 2)
     R_cw: np.ndarray  # (n, 3, 3) camera-from-world rotation of each point's camera
     t_cw: np.ndarray  # (n, 3)
-    intr: tuple[np.ndarray, ...]  # fx, fy, cx, cy (n,) and dist5 (n, 5)
+    intr: tuple[np.ndarray, ...]  # fx, fy, cx, cy (n,) and dist (n, 14), OpenCV order
     view_of_point: np.ndarray  # (n,)
     wr: np.ndarray  # (2n,) weight of each residual: (CORNER_SIGMA_PX / view's corner sigma)^2
     views: list[TagView]
-    cams: dict[str, CameraModel]
-    lens5: bool  # every camera uses at most k1 k2 p1 p2 k3 (analytic Jacobian)
 
     def p_cam(self, T_world_body: np.ndarray) -> np.ndarray:
         p_world = self.pts_body @ T_world_body[:3, :3].T + T_world_body[:3, 3]
@@ -107,16 +107,8 @@ class _Problem:
         """Residuals for a batch of poses (B, 4, 4) -> (B, 2n)."""
         p_world = np.einsum("bij,nj->bni", Ts[:, :3, :3], self.pts_body) + Ts[:, None, :3, 3]
         p_cam = np.einsum("nij,bnj->bni", self.R_cw, p_world) + self.t_cw
-        xy = p_cam[..., :2] / p_cam[..., 2:3]
-        fx, fy, cx, cy, dist5 = self.intr
-        if self.lens5:
-            xyd = _distort5(xy, dist5)
-        else:
-            xyd = np.empty_like(xy)
-            cam_of_point = np.array([self.views[v].camera for v in self.view_of_point])
-            for name in set(cam_of_point):
-                m = cam_of_point == name
-                xyd[:, m] = distort_normalized(xy[:, m], self.cams[name].dist)
+        fx, fy, cx, cy, dist = self.intr
+        xyd = distort_normalized(p_cam[..., :2] / p_cam[..., 2:3], dist)
         uv = np.stack([fx * xyd[..., 0] + cx, fy * xyd[..., 1] + cy], axis=-1)
         return (uv - self.px).reshape(len(Ts), -1)
 
@@ -124,25 +116,9 @@ class _Problem:
         return np.repeat(self.view_of_point, 2)
 
 
-def _distort5(xy: np.ndarray, dist5: np.ndarray) -> np.ndarray:
-    x, y = xy[..., 0], xy[..., 1]
-    k1, k2, p1, p2, k3 = dist5.T
-    r2 = x * x + y * y
-    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xy2 = 2 * x * y
-    return np.stack(
-        [
-            x * radial + p1 * xy2 + p2 * (r2 + 2 * x * x),
-            y * radial + p1 * (r2 + 2 * y * y) + p2 * xy2,
-        ],
-        axis=-1,
-    )
-
-
 def _build(body: BodySpec, views: list[TagView], cameras: dict[str, CameraModel]) -> _Problem:
     tags = {t.id: t for t in body.tags}
     pts, px, R_cw, t_cw, intr, vop, wr = [], [], [], [], [], [], []
-    lens5 = True
     for i, v in enumerate(views):
         cam = cameras[v.camera]
         tag = tags[v.tag_id]
@@ -151,9 +127,8 @@ def _build(body: BodySpec, views: list[TagView], cameras: dict[str, CameraModel]
         px.append(v.corners_px)
         R_cw.append(np.broadcast_to(T_cw[:3, :3], (4, 3, 3)))
         t_cw.append(np.broadcast_to(T_cw[:3, 3], (4, 3)))
-        d = np.zeros(5)
-        d[: min(5, len(cam.dist))] = cam.dist[:5]
-        lens5 &= not np.any(cam.dist[5:])
+        d = np.zeros(LENS_COEFFICIENTS)
+        d[: len(cam.dist)] = cam.dist
         intr.append(np.tile([cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2], *d], (4, 1)))
         vop.append(np.full(4, i))
         sigma = v.corner_sigma_px if v.corner_sigma_px else CORNER_SIGMA_PX
@@ -168,8 +143,6 @@ def _build(body: BodySpec, views: list[TagView], cameras: dict[str, CameraModel]
         np.concatenate(vop),
         np.concatenate(wr),
         list(views),
-        cameras,
-        lens5,
     )
 
 
@@ -185,21 +158,12 @@ def _robust_cost(r: np.ndarray, k: float, wr: np.ndarray) -> float:
     return float(np.sum(wr[0::2] * np.where(e <= k, 0.5 * e**2, k * (e - 0.5 * k))))
 
 
-def _jacobian(prob: _Problem, T: np.ndarray, eps: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+def _jacobian(prob: _Problem, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Residuals (2n,) and their Jacobian (2n, 6) in the right perturbation.
 
     With T @ exp([w, v]) a body point p moves by R (w x p + v), so in the camera
-    d p_cam / d w = -R_cam_body [p]_x and d p_cam / d v = R_cam_body. Lenses beyond
-    k1 k2 p1 p2 k3 fall back to central differences.
+    d p_cam / d w = -R_cam_body [p]_x and d p_cam / d v = R_cam_body.
     """
-    if not prob.lens5:
-        Ts = [T]
-        for j in range(6):
-            d = np.zeros(6)
-            d[j] = eps
-            Ts.extend([right_perturb(T, d), right_perturb(T, -d)])
-        R = prob.residuals_batch(np.array(Ts))
-        return R[0], (R[1::2] - R[2::2]).T / (2 * eps)
     R_wb = T[:3, :3]
     p_cam = prob.p_cam(T)
     uv, J_pc = project_cam_points_with_jacobian(*prob.intr, p_cam)

@@ -256,21 +256,10 @@ def _pattern_matches(gray, model: EdgeModel, T, size_m, K, dist) -> bool:
 
 def _project_with_jacobian(K, dist, T_cam_tag, P_tag) -> tuple[np.ndarray, np.ndarray]:
     """Pixels (n, 2) and d(pixel)/d(right perturbation [w, v]) (n, 2, 6) of tag points."""
-    d5 = np.zeros(5)
-    d5[: min(5, len(dist))] = np.asarray(dist, float)[:5]
     n = len(P_tag)
     R = T_cam_tag[:3, :3]
     p_cam = P_tag @ R.T + T_cam_tag[:3, 3]
-    uv, J_pc = project_cam_points_with_jacobian(
-        np.full(n, K[0, 0]),
-        np.full(n, K[1, 1]),
-        np.full(n, K[0, 2]),
-        np.full(n, K[1, 2]),
-        np.tile(d5, (n, 1)),
-        p_cam,
-    )
-    if np.any(np.asarray(dist, float)[5:]):
-        uv = project_points(K, dist, T_cam_tag, P_tag)  # exact pixels for richer lens models
+    uv, J_pc = project_cam_points_with_jacobian(K[0, 0], K[1, 1], K[0, 2], K[1, 2], dist, p_cam)
     # R (w x p): columns R (e_k x p); tag points have z = 0.
     x, y = P_tag[:, 0], P_tag[:, 1]
     z0 = np.zeros(n)
