@@ -21,11 +21,19 @@ import viser
 import websockets
 from live import demo_server
 
-from navapp.geometry import inv_T, look_at_T_world_cam, project_points, quat_wxyz_from_R
+from navapp.geometry import (
+    inv_T,
+    look_at_T_world_cam,
+    project_points,
+    quat_wxyz_from_R,
+    tag_corners_tag,
+    transform_points,
+)
 from navapp.server.scene.ar import three_js_pixel, virtual_camera
 from navapp.server.service.errors import AppError
 from navapp.server.service.loop_thread import AppThread, wait_until
 from navapp.server.service.mailbox import Broadcast, Mailbox
+from navapp.server.service.views import TAG_BGR, annotate
 from navapp.server.web.server import Server, build_web_app
 
 
@@ -324,12 +332,52 @@ def test_token_is_required_off_loopback(service) -> None:
 
 
 def test_side_by_side_frame_is_annotated(service) -> None:
+    """The outline of each head tag is drawn where the tracked head pose projects its
+    corners, and not a few pixels beside it; the endpoint serves that image."""
     _, server = service
+    app = server.app
+    cam = app.rig.camera("cam0")
+    head = {t.id: t for t in app.rig.bodies["head"].tags}
+
+    def seen() -> bool:
+        st = app.state
+        cr = st.result.cameras.get("cam0") if st is not None else None
+        return (
+            st.T_world_head is not None
+            and st.frameset.bgr("cam0") is not None
+            and any(d.tag_id in head for d in (cr.detections if cr else ()))
+        )
+
+    assert wait_until(seen, 20)
+    st = app.state
+    raw = st.frameset.bgr("cam0")
+    drawn = annotate(st, cam, raw)
+    T_cam_world = inv_T(cam.T_world_cam)
+
+    def share_green(pts: np.ndarray) -> float:
+        """Share of points with a pixel of the tag colour within 1 px."""
+        hits = 0
+        for u, v in np.round(pts).astype(int):
+            patch = drawn[max(v - 1, 0) : v + 2, max(u - 1, 0) : u + 2].reshape(-1, 3).astype(int)
+            hits += bool(np.any(np.abs(patch - TAG_BGR).max(axis=1) < 40))
+        return hits / len(pts)
+
+    ids = [d.tag_id for d in st.result.cameras["cam0"].detections if d.tag_id in head]
+    for tag_id in ids:
+        tag = head[tag_id]
+        corners = transform_points(st.T_world_head @ tag.T_body_tag, tag_corners_tag(tag.size_m))
+        px = project_points(cam.K, cam.dist, T_cam_world, corners)  # (4, 2)
+        s = np.linspace(0.1, 0.9, 9)[:, None]
+        edges = np.concatenate([px[k] + s * (px[(k + 1) % 4] - px[k]) for k in range(4)])
+        centre = px.mean(axis=0)
+        out = edges + 8 * (edges - centre) / np.linalg.norm(edges - centre, axis=1)[:, None]
+        assert share_green(edges) >= 0.9, (tag_id, share_green(edges))
+        assert share_green(out) <= 0.2, (tag_id, share_green(out))
+    assert ids and not np.array_equal(drawn, raw)
     with urllib.request.urlopen(f"http://127.0.0.1:{server.port}/api/cameras/cam0/frame.jpg") as r:
-        data = r.read()
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    cam = server.app.rig.camera("cam0")
+        img = cv2.imdecode(np.frombuffer(r.read(), np.uint8), cv2.IMREAD_COLOR)
     assert img.shape == (cam.height, cam.width, 3)
+    assert np.any(np.abs(img.reshape(-1, 3).astype(int) - TAG_BGR).max(axis=1) < 40)
 
 
 def test_trimesh_available_for_checks() -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import threading
 import time
 import urllib.error
 import urllib.request
@@ -196,18 +197,28 @@ def test_recording_of_the_demo_retracks_offline(service, tmp_path) -> None:
 
 
 def test_recorder_drops_instead_of_blocking(tmp_path) -> None:
+    """With the disk held (the writer waits on a gate), every offer returns at once:
+    one frame set in the writer, ``pending`` in the buffer, the rest dropped and counted."""
     rig = SimScene("paper", 0, image_scale=0.25).rig
     jpeg = cv2.imencode(".jpg", np.zeros((270, 480, 3), np.uint8))[1].tobytes()
     rec = LiveRecorder(tmp_path / "r", rig, pending=1)
-    costs = []
+    disk = threading.Event()
+    write_frame = rec.writer.write_frame
+
+    def held_write(*args) -> None:
+        disk.wait()
+        write_frame(*args)
+
+    rec.writer.write_frame = held_write
+    taken = []
     for i in range(300):
         fs = FrameSet(i, i / 30, {c: CameraFrame(c, i / 30, jpeg=jpeg) for c in rig.camera_names})
-        t = time.perf_counter()
-        rec.offer(fs)
-        costs.append(time.perf_counter() - t)
+        taken.append(rec.offer(fs))  # a blocking offer would hang here, the disk being held
+    assert 1 <= sum(taken) <= 2 and taken[0]
+    assert rec.dropped == 300 - sum(taken)
+    disk.set()
     st = rec.stop()
-    assert st.frames_dropped > 0 and st.frames_written + st.frames_dropped == 300
-    assert np.median(costs) < 1e-3
+    assert st.frames_written == sum(taken) and st.frames_dropped == 300 - sum(taken)
     assert len(Recording.open(tmp_path / "r").frames) == st.frames_written
 
 

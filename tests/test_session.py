@@ -242,21 +242,18 @@ class Demo:
             cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1
         )
         self.stderr: list[str] = []
-        lines: queue.Queue[str] = queue.Queue()
+        lines: queue.Queue[str | None] = queue.Queue()
         threading.Thread(target=self._pump, args=(self.proc.stdout, lines.put), daemon=True).start()
+        keep = self.stderr.append
         threading.Thread(
-            target=self._pump, args=(self.proc.stderr, self.stderr.append), daemon=True
+            target=self._pump, args=(self.proc.stderr, lambda ln: ln and keep(ln)), daemon=True
         ).start()
-        deadline = time.monotonic() + 30
         self.url = ""
-        while not self.url:
-            try:
-                line = lines.get(timeout=max(0.1, deadline - time.monotonic()))
-            except queue.Empty:
-                self.kill()
-                raise AssertionError(
-                    f"demo did not start: {''.join(self.stderr)[-2000:]}"
-                ) from None
+        while not self.url:  # however long a loaded machine takes, until it says or exits
+            line = lines.get()
+            if line is None:
+                self.proc.wait(10)
+                raise AssertionError(f"demo did not start: {''.join(self.stderr)[-2000:]}")
             if line.startswith("navapp: open "):
                 self.url = line.split()[-1].rstrip("/")
 
@@ -264,6 +261,7 @@ class Demo:
     def _pump(stream, put) -> None:
         for line in stream:
             put(line)
+        put(None)  # end of output: the process has exited
 
     def call(self, path: str, body: bytes | dict | None = None, method: str = "GET"):
         data = json.dumps(body).encode() if isinstance(body, dict) else body
@@ -319,7 +317,11 @@ def test_sigkill_while_pulsing_loses_at_most_the_pulse_in_flight(tmp_path: Path)
             stop = threading.Event()
             worker = threading.Thread(target=pulse_until, args=(demo, stop, round_, acked))
             worker.start()
-            time.sleep(rng.uniform(0.2, 0.8))
+            # Killed after a chosen number of acknowledged pulses (not after a time, which a
+            # loaded machine stretches): at least two in all, so one can be damaged below.
+            kill_after = len(acked) + rng.randint(2, 6)
+            while len(acked) < kill_after and worker.is_alive():
+                time.sleep(0.005)
             demo.kill()
             stop.set()
             worker.join(15)

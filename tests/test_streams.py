@@ -18,7 +18,6 @@ import threading
 import time
 import typing
 import urllib.request
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -231,16 +230,24 @@ def test_commands_parse_and_bad_lines_say_why() -> None:
 
 # ---- fan-out limits, on their own ---------------------------------------------------------
 def test_fanout_skips_for_rate_and_drops_a_client_that_never_reads() -> None:
+    """200 frames offered 10 ms apart on the server's clock (2 s): at most the 50/s
+    limit's share is sent to each reader, however busy the machine."""
     limits = Limits(max_hz=50.0, stall_s=0.5, high_water=8192, sndbuf=8192)
+    step_s, offered = 0.01, 200
+    now = [0.0]
 
     async def main() -> dict:
-        server = await StreamServer("127.0.0.1", 0, limits).start()
+        server = await StreamServer("127.0.0.1", 0, limits, clock=lambda: now[0]).start()
         loop = asyncio.get_running_loop()
         stuck = socket.socket()
         stuck.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
         stuck.setblocking(False)
         await loop.sock_connect(stuck, ("127.0.0.1", server.port))
         readers = [await asyncio.open_connection("127.0.0.1", server.port) for _ in range(2)]
+        for _ in range(1000):  # all three connected before the first frame
+            if len(server.clients) == 3:
+                break
+            await asyncio.sleep(0.01)
         counts = [0, 0]
 
         async def read(i: int, r: asyncio.StreamReader) -> None:
@@ -249,22 +256,20 @@ def test_fanout_skips_for_rate_and_drops_a_client_that_never_reads() -> None:
 
         tasks = [asyncio.create_task(read(i, r)) for i, (r, _) in enumerate(readers)]
         frame = b"frame" + b"x" * 2000 + b"\n"
-        peak = offered = 0
-        t0 = loop.time()
-        while loop.time() - t0 < 2.0:  # 100 frames/s of 2 kB (fewer if the machine is busy)
+        peak = 0
+        for k in range(offered):
+            now[0] = k * step_s
             server.publish(frame)
-            offered += 1
             peak = max([peak, *(c.channel.buffered() for c in server.clients.values())])
-            await asyncio.sleep(0.01)
-        elapsed = loop.time() - t0
-        stats = [c.channel.stats() for c in server.clients.values()]
-        sent = [st["sent"] for st in stats]
-        for _ in range(100):  # let the readers take what was sent
-            if counts == sent:
+            await asyncio.sleep(0.01)  # real time too: the stuck client's stall is real
+        for _ in range(200):  # the stuck client's drain times out; the readers catch up
+            sent = [c.channel.sent for c in server.clients.values()]
+            if len(server.clients) == 2 and counts == sent:
                 break
             await asyncio.sleep(0.05)
-        out = {"counts": counts, "peak": peak, "dropped": list(server.dropped), "sent": sent}
-        out |= {"offered": offered, "elapsed": elapsed, "stats": stats}
+        stats = [c.channel.stats() for c in server.clients.values()]
+        out = {"counts": counts, "peak": peak, "dropped": list(server.dropped)}
+        out |= {"sent": [st["sent"] for st in stats], "stats": stats}
         out["clients"] = len(server.clients)
         for t in tasks:
             t.cancel()
@@ -273,13 +278,13 @@ def test_fanout_skips_for_rate_and_drops_a_client_that_never_reads() -> None:
         return out
 
     out = asyncio.run(main())
-    # Readers get at most the rate limit's 50/s of what was offered (skipping, not a
-    # backlog); every frame is either sent, skipped or still waiting in the one slot.
-    most = 50.0 * out["elapsed"] + 2
+    # GCRA with half a period of tolerance: in a window of W seconds at most W * 50 + 1.5
+    # frames go out, and the frame left in the slot may follow after it.
+    most = int(50.0 * (offered - 1) * step_s + 2.5)
     for st in out["stats"]:
         assert st["sent"] <= most, out
-        assert st["sent"] + st["skipped"] in (out["offered"], out["offered"] - 1), out
-        assert st["skipped"] >= out["offered"] - most - 1, out
+        assert st["sent"] + st["skipped"] in (offered, offered - 1), out
+        assert st["skipped"] >= offered - most - 1, out
     assert out["counts"] == out["sent"], out  # what was written was read, whole
     assert len(out["dropped"]) == 1 and "not reading" in out["dropped"][0], out
     assert out["clients"] == 2
@@ -369,8 +374,9 @@ class JsonClient:
     def send(self, data: bytes | dict) -> None:
         self.sock.sendall(data if isinstance(data, bytes) else json.dumps(data).encode() + b"\n")
 
-    def rate(self, t0: float, t1: float) -> float:
-        return sum(t0 <= t < t1 for t, _ in self.poses) / (t1 - t0)
+    def count(self, t0: float, t1: float) -> int:
+        """Pose lines received between t0 and t1 (this process's monotonic clock)."""
+        return sum(t0 <= t < t1 for t, _ in self.poses)
 
     def event(self, pred, timeout_s: float = 5.0) -> dict | None:
         ok = wait_until(lambda: any(pred(e) for e in self.events), timeout_s, 0.01)
@@ -408,12 +414,10 @@ class IgtlClients:
             c.stop()
 
 
-def warn_if_slow(tracked_hz: float, msg: str) -> None:
-    """Clients must get 25/s, or 85% of what was tracked when another load on the machine
-    keeps the demo itself below that (pyigtl keeps only the newest message per device, so
-    a poller starved of CPU loses some): then say so instead of blaming the streams."""
-    if tracked_hz < 25.0:
-        warnings.warn(f"the demo tracked below 25/s on this machine: {msg}", stacklevel=2)
+# Clients must get 85% of the frames tracked meanwhile, a count and not a rate, so a
+# loaded machine that tracks fewer frames asks for fewer (pyigtl keeps only the newest
+# message per device, so a poller starved of CPU loses a few).
+SHARE_OF_TRACKED = 0.85
 
 
 def check_pose_message(m: dict, rec: tuple) -> None:
@@ -484,13 +488,11 @@ def test_three_clients_each_get_matching_poses_while_bad_clients_do_not_slow_the
             sample()
             time.sleep(0.1)
         t1, n1 = time.monotonic(), app.frames_tracked
-        tracked = (n1 - n0) / (t1 - t0)
-        need = min(25.0, 0.85 * tracked)  # see warn_if_slow
-        json_rates = [c.rate(t0, t1) for c in good]
-        igtl_rates = [len(igc.updates(i, "HeadToTracker", t0, t1)) / (t1 - t0) for i in range(3)]
-        msg = f"tracking {tracked:.1f}/s, json {json_rates}, igtl {igtl_rates}"
-        assert all(r >= need for r in json_rates + igtl_rates), msg
-        warn_if_slow(tracked, msg)
+        need = SHARE_OF_TRACKED * (n1 - n0)
+        json_counts = [c.count(t0, t1) for c in good]
+        igtl_counts = [len(igc.updates(i, "HeadToTracker", t0, t1)) for i in range(3)]
+        msg = f"tracked {n1 - n0}, json {json_counts}, igtl {igtl_counts}"
+        assert n1 > n0 and all(n >= need for n in json_counts + igtl_counts), msg
         # Every pose matches the tracker's state of its frame (Unity conversion undone).
         states = lv.states.copy()
         for c in good:
@@ -521,7 +523,7 @@ def test_three_clients_each_get_matching_poses_while_bad_clients_do_not_slow_the
         assert status and status[0].startswith("HeadToTracker=")
         # The bad clients: errors back, connection kept; the stuck ones dropped, bounded.
         errors = [e["error"] for e in garbage.events if e["type"] == "error"]
-        assert len(errors) >= 30 and not garbage.eof and garbage.rate(t0, t1) >= need
+        assert len(errors) >= 30 and not garbage.eof and garbage.count(t0, t1) >= need
         for why in ("malformed JSON", "expected a JSON object", "command: unknown", "hz:"):
             assert any(e.startswith(why) for e in errors), why
         assert any(e.startswith("line too long") for e in errors)
@@ -574,11 +576,16 @@ def test_commands_set_target_log_pulse_and_rate(live) -> None:
         t0, n0 = time.monotonic(), th.call(lambda: app.frames_tracked)
         time.sleep(2.0)
         t1, n1 = time.monotonic(), th.call(lambda: app.frames_tracked)
-        tracked_hz = (n1 - n0) / (t1 - t0)  # what there was to send (less on a busy machine)
-        assert a.rate(t0, t1) <= 10 + 1.0, a.rate(t0, t1)  # never above the asked rate
-        assert a.rate(t0, t1) >= 0.4 * min(10.0, tracked_hz), (a.rate(t0, t1), tracked_hz)
-        # The other client keeps its own rate: every tracked frame (a few lost to jitter).
-        assert b.rate(t0, t1) >= 0.8 * tracked_hz, (b.rate(t0, t1), tracked_hz)
+        # The limit itself is counted against a known clock in the fan-out test above;
+        # here: the server paces a at 10/s and b at the tracking rate, and b, not a,
+        # gets every tracked frame (a few lost to jitter).
+        rates = {
+            c["name"].rsplit(":", 1)[-1]: c["rate_hz"]
+            for c in th.call(hub.stats)["unity"]["clients"]
+        }
+        assert rates[str(a.port)] == 10.0 and rates[str(b.port)] == Live.LIMITS.max_hz, rates
+        got_a, got_b = a.count(t0, t1), b.count(t0, t1)
+        assert 0 < got_a <= got_b and got_b >= 0.8 * (n1 - n0), (got_a, got_b, n1 - n0)
     finally:
         th.call(app.set_active, "t1")
         a.close()
@@ -640,12 +647,9 @@ def test_navapp_demo_serves_both_streams() -> None:
         t0, n0 = time.monotonic(), tracked()
         time.sleep(3.0)
         t1, n1 = time.monotonic(), tracked()
-        rate = (n1 - n0) / (t1 - t0)
-        need = min(25.0, 0.85 * rate)
-        assert rate > 5, f"the demo is not tracking ({rate:.1f}/s)"
-        got = [jc.rate(t0, t1), len(igc.updates(0, "HeadToTracker", t0, t1)) / (t1 - t0)]
-        assert all(r >= need for r in got), (rate, got)
-        warn_if_slow(rate, f"tracking {rate:.1f}/s, json and igtl {got}")
+        assert n1 > n0, "the demo is not tracking"
+        got = [jc.count(t0, t1), len(igc.updates(0, "HeadToTracker", t0, t1))]
+        assert all(n >= SHARE_OF_TRACKED * (n1 - n0) for n in got), (n1 - n0, got)
         # The two streams agree on the head pose of the same instant.
         poses = [m for _, m in jc.poses]
         times = np.array([m["time_unix"] for m in poses])

@@ -62,42 +62,47 @@ def test_webcams_degrade_and_recover(clips) -> None:
         WebcamSpec("cam2", str(d / "cam0.avi"), 640, 480, FPS),  # the wrong mode
     ]
     src = WebcamSource(rig, specs, match_tolerance_s=TOLERANCE_S)
-    sets: list[tuple[float, FrameSet, dict]] = []
+    sets: list[tuple[FrameSet, dict]] = []
+    cam1 = src.cams["cam1"]
 
-    def plug_in() -> None:
-        time.sleep(0.3)
+    def plug_in() -> None:  # once cam1 has failed to open: no race with its first attempt
+        while "cannot open" not in (cam1.error or ""):
+            time.sleep(0.01)
         os.link(d / "cam1-ready.avi", late)
 
-    async def collect(seconds: float) -> None:
-        t0 = time.monotonic()
+    def came_back() -> bool:  # cam1 appeared, stalled (its clip ended) and was reopened
+        ok = [fs.frames["cam1"].ok for fs, _ in sets]
+        return cam1.reconnects >= 2 and len(np.flatnonzero(np.diff(np.array(ok, int)))) >= 3
+
+    async def collect(most_sets: int) -> None:
         async for fs in src.frames():
-            sets.append((time.monotonic() - t0, fs, src.status()))
-            if time.monotonic() - t0 > seconds:
+            sets.append((fs, src.status()))
+            if came_back() or len(sets) >= most_sets:
                 break
 
     threading.Thread(target=plug_in, daemon=True).start()
     try:
-        asyncio.run(collect(2.7))
+        asyncio.run(collect(3000))  # ends on cam1's return (~2 s), not on the clock
     finally:
         src.close()
 
-    first_status = sets[0][2]
-    assert "cannot open" in first_status["cam1"]["error"]
-    assert all("delivers" in s["cam2"]["error"] for _, _, s in sets[10:])
-    assert all(not fs.frames["cam2"].ok for _, fs, _ in sets)
-    # cam0 delivers all along: about one frame set per cam0 frame.
-    assert sum(fs.frames["cam0"].ok for _, fs, _ in sets) >= 0.8 * FPS * 2.7
-    cam1 = [(t, fs.frames["cam1"]) for t, fs, _ in sets]
-    ok = np.array([f.ok for _, f in cam1])
+    statuses = [s for _, s in sets]
+    cam1_first = next(i for i, (fs, _) in enumerate(sets) if fs.frames["cam1"].ok)
+    assert any("cannot open" in (s["cam1"]["error"] or "") for s in statuses[:cam1_first])
+    mode = [i for i, s in enumerate(statuses) if "delivers" in (s["cam2"]["error"] or "")]
+    assert mode and all("delivers" in s["cam2"]["error"] for s in statuses[mode[0] :])
+    assert all(not fs.frames["cam2"].ok for fs, _ in sets)
+    # cam0 delivers all along: it is in nearly every frame set.
+    assert sum(fs.frames["cam0"].ok for fs, _ in sets) >= 0.8 * len(sets)
+    ok = np.array([fs.frames["cam1"].ok for fs, _ in sets])
     runs = np.flatnonzero(np.diff(ok.astype(int)))  # where cam1 comes and goes
-    assert not ok[0] and len(runs) >= 3, "cam1 should appear, stall and come back"
-    stalled = [f for _, f in cam1[runs[1] + 1 : runs[2] + 1]]
+    assert came_back() and not ok[0], "cam1 should appear, stall and come back"
+    stalled = [fs.frames["cam1"] for fs, _ in sets[runs[1] + 1 : runs[2] + 1]]
     assert all("read failed" in (f.error or "") or "no frame" in (f.error or "") for f in stalled)
-    assert sets[-1][2]["cam1"]["reconnects"] >= 2
     # Timestamps: every set's frames lie within a period plus the tolerance of each other,
     # and no frame is used twice.
     last: dict[str, float] = {}
-    for _, fs, _ in sets:
+    for fs, _ in sets:
         ts = [f.timestamp_s for f in fs.frames.values() if f.ok]
         assert max(ts) - min(ts) <= 1 / FPS + TOLERANCE_S + 1e-6
         assert fs.timestamp_s == min(ts)

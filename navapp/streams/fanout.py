@@ -17,6 +17,7 @@ import contextlib
 import socket
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 
@@ -50,10 +51,21 @@ def tune_socket(writer: asyncio.StreamWriter, limits: Limits) -> None:
 
 
 class Channel:
-    """Latest-value frame slot + bounded event queue + rate limit, drained by ``run``."""
+    """Latest-value frame slot + bounded event queue + rate limit, drained by ``run``.
 
-    def __init__(self, name: str, writer: asyncio.StreamWriter, limits: Limits) -> None:
+    ``clock`` (seconds) paces the rate limit; a test passes its own to count frames
+    against a known time instead of the machine's.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        writer: asyncio.StreamWriter,
+        limits: Limits,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.name = name
+        self.clock = clock
         self.writer = writer
         self.limits = limits
         self.period_s = 1.0 / limits.max_hz
@@ -66,7 +78,7 @@ class Channel:
         self.events_sent = 0
         self.bytes_sent = 0
         self.closed: str | None = None  # why the channel closed (None: open)
-        self.connected_s = time.monotonic()
+        self.connected_s = clock()
 
     # ---- producers (the app loop; never block) ---------------------------------------
     def offer(self, frame: bytes) -> None:
@@ -124,7 +136,7 @@ class Channel:
                     self._wake.clear()
                     await self._wake.wait()
                     continue
-                now = time.monotonic()
+                now = self.clock()
                 # GCRA with half a period of tolerance: a client at the tracking rate gets
                 # every frame despite jitter; on average never more than its rate.
                 early = self._tat - 0.5 * self.period_s - now
@@ -190,9 +202,16 @@ class StreamServer:
     kind = "stream"
 
     def __init__(
-        self, host: str, port: int, limits: Limits | None = None, *, auth_required: bool = False
+        self,
+        host: str,
+        port: int,
+        limits: Limits | None = None,
+        *,
+        auth_required: bool = False,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.host = host
+        self.clock = clock  # paces every client's rate limit (Channel)
         self.port = port
         self.limits = limits or Limits()
         self.auth_required = auth_required
@@ -255,7 +274,7 @@ class StreamServer:
         peer = writer.get_extra_info("peername")
         name = f"{self.kind}:{peer[0]}:{peer[1]}" if peer else self.kind
         self.served += 1
-        client = Client(self.served, name, Channel(name, writer, self.limits))
+        client = Client(self.served, name, Channel(name, writer, self.limits, self.clock))
         client.authorized = not self.auth_required
         self.clients[client.id] = client
         for data in self.greeting(client):
