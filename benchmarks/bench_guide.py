@@ -21,12 +21,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path[:0] = [str(ROOT), str(ROOT / "tests")]  # this checkout's navapp, tests/browser.py
-from browser import chromium  # noqa: E402
-
-from navapp.server.launch import demo_app  # noqa: E402
-from navapp.server.service.loop_thread import AppThread  # noqa: E402
-from navapp.server.web.server import Server  # noqa: E402
+sys.path.insert(0, str(ROOT))  # this checkout's navapp
+from navapp.devtools import chromium, start_demo  # noqa: E402
 
 
 def stats(name: str, ms: np.ndarray) -> str:
@@ -57,14 +53,8 @@ def main() -> None:
     ap.add_argument("--loop-s", type=float, default=4.0)
     a = ap.parse_args()
 
-    async def start() -> Server:
-        return await Server(demo_app(image_scale=a.scale, loop_s=a.loop_s), "127.0.0.1", 0).start()
-
-    th = AppThread(start)
-    server = th.start(180)
+    th, server = start_demo(a.scale, a.loop_s, start_timeout_s=180, whole_clip=True)
     app = server.app
-    src = app.source
-    assert src.wait_frames(src.frames_total, 600), "clip not rendered"
     try:
         with sync_playwright() as p:
             browser = chromium(p)

@@ -20,10 +20,9 @@ import numpy as np
 import viser
 import websockets
 
+from navapp.devtools import start_demo
 from navapp.geometry import quat_wxyz_from_R
-from navapp.server.launch import demo_app
-from navapp.server.service.loop_thread import AppThread, wait_until
-from navapp.server.web.server import Server
+from navapp.server.service.loop_thread import wait_until
 
 
 def camera_message(T: np.ndarray) -> bytes:
@@ -51,17 +50,11 @@ def main() -> None:
     ap.add_argument("--loop-s", type=float, default=4.0)
     a = ap.parse_args()
 
-    async def start() -> Server:
-        return await Server(demo_app(image_scale=a.scale, loop_s=a.loop_s), "127.0.0.1", 0).start()
-
-    th = AppThread(start)
-    server = th.start(120)
+    t0 = time.monotonic()
+    th, server = start_demo(a.scale, a.loop_s, start_timeout_s=120, whole_clip=True)
     app = server.app
     src = app.source
-    t0 = time.monotonic()
-    src.wait_frames(src.frames_total, 600)
     print(f"clip of {src.frames_total} frame sets rendered in {time.monotonic() - t0:.0f} s")
-    wait_until(lambda: src._proc is None or src._proc.poll() is not None, 30)
 
     async def viewers() -> list:
         url = f"ws://127.0.0.1:{server.port}/viser/"

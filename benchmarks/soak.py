@@ -35,10 +35,11 @@ import numpy as np
 import pyigtl
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tests"))  # tests/browser.py: Debian's Chromium and its flags
-from browser import CHROMIUM, FLAGS  # noqa: E402
+sys.path.insert(0, str(ROOT))  # this checkout's navapp
+from navapp import devtools  # noqa: E402
 
-CHROMIUM_FLAGS = ["--headless", *FLAGS, "--window-size=1024,768"]
+CHROMIUM = devtools.CHROMIUM
+CHROMIUM_FLAGS = ["--headless", *devtools.CHROMIUM_FLAGS, "--window-size=1024,768"]
 
 
 def free_port() -> int:

@@ -156,16 +156,29 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("simulate", help="render a synthetic multi-camera recording with truth")
     s.add_argument("out", help="output recording folder")
-    s.add_argument("--preset", choices=PRESETS, default="paper")
-    s.add_argument("--frames", type=int, default=60)
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument(
+        "--preset", choices=PRESETS, default="paper", help="scene and motion (see the README)"
+    )
+    s.add_argument("--frames", type=int, default=60, help="frame sets to render")
+    s.add_argument("--seed", type=int, default=0, help="random seed of motion, noise and clutter")
     s.set_defaults(func=_cmd_simulate)
 
     t = sub.add_parser("track", help="track a recording folder into poses.jsonl")
     t.add_argument("rec", help="recording folder (rig.json, frames.csv, <camera>/NNNNNN.jpg)")
     t.add_argument("--out", required=True, help="output JSON-lines file")
-    t.add_argument("--fusion", choices=("joint", "paper"), default="joint")
-    t.add_argument("--detector", choices=("apriltag", "opencv"), default="apriltag")
+    t.add_argument(
+        "--fusion",
+        choices=("joint", "paper"),
+        default="joint",
+        help="joint: all corners of all views in one robust fit; paper: per-view poses, "
+        "inverse-variance weighted",
+    )
+    t.add_argument(
+        "--detector",
+        choices=("apriltag", "opencv"),
+        default="apriltag",
+        help="AprilTag 3 (the accurate default) or OpenCV's aruco",
+    )
     t.add_argument(
         "--filter",
         choices=("still", "none"),
@@ -185,10 +198,12 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="benchmarks that print their figures")
     bsub = b.add_subparsers(dest="bench", required=True)
     bt = bsub.add_parser("tracking", help="accuracy, precision, coverage and speed of tracking")
-    bt.add_argument("--presets", default="paper,static,hard,noextrinsics")
-    bt.add_argument("--frames", type=int, default=90)
-    bt.add_argument("--seed", type=int, default=1)
-    bt.add_argument("--detectors", default="apriltag,opencv")
+    bt.add_argument(
+        "--presets", default="paper,static,hard,noextrinsics", help="comma-separated presets"
+    )
+    bt.add_argument("--frames", type=int, default=90, help="frame sets per recording")
+    bt.add_argument("--seed", type=int, default=1, help="random seed of the recordings")
+    bt.add_argument("--detectors", default="apriltag,opencv", help="comma-separated detectors")
     bt.add_argument("--workdir", help="where to render the recordings (default: a temp folder)")
     bt.add_argument("--json", help="also write the figures to this JSON file")
     bt.set_defaults(func=_cmd_bench)
@@ -197,7 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_serve_options(d)
     d.add_argument("--terminal", action="store_true", help="print tracking in the terminal")
     d.add_argument("--frames", type=int, default=90, help="frames of the terminal demo")
-    d.add_argument("--seed", type=int, default=1)
+    d.add_argument("--seed", type=int, default=1, help="random seed of the simulated rig")
     d.add_argument("--image-scale", type=float, default=0.5, help="simulated camera resolution")
     d.add_argument("--loop-s", type=float, default=8.0, help="length of the simulated clip")
     d.add_argument(

@@ -187,8 +187,8 @@ def _board_spec(args: argparse.Namespace) -> BoardSpec:
         kind=args.board,
         cols=args.cols,
         rows=args.rows,
-        square_m=args.square_m,
-        marker_m=args.marker_m,
+        square_m=args.square_mm * 1e-3,
+        marker_m=None if args.marker_mm is None else args.marker_mm * 1e-3,
         dictionary=args.dict,
         legacy=args.legacy,
     )
@@ -395,8 +395,22 @@ def _cmd_check(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------- parsers
 
 
+class _MetresToMm(argparse.Action):
+    """The old metres spelling of a size option (``--square-m``): still read, as mm, with
+    a one-line notice, so scripts keep working while every size on the CLI is in mm."""
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        new = "--" + self.dest.replace("_", "-")
+        print(
+            f"navapp: {option_string} (metres) is deprecated; use {new} "
+            f"{values * 1e3:g} (millimetres)",
+            file=sys.stderr,
+        )
+        setattr(namespace, self.dest, values * 1e3)
+
+
 def _add_board_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--board", choices=BOARD_KINDS, required=True)
+    p.add_argument("--board", choices=BOARD_KINDS, required=True, help="chessboard or ChArUco")
     p.add_argument(
         "--cols",
         type=int,
@@ -409,8 +423,26 @@ def _add_board_args(p: argparse.ArgumentParser) -> None:
         required=True,
         help="chessboard: inner corners down; charuco: squares down",
     )
-    p.add_argument("--square-m", type=float, required=True, help="square edge, metres")
-    p.add_argument("--marker-m", type=float, help="charuco: marker edge, metres")
+    square = p.add_mutually_exclusive_group(required=True)
+    square.add_argument("--square-mm", type=float, metavar="MM", help="square edge, mm")
+    square.add_argument(
+        "--square-m",
+        dest="square_mm",
+        type=float,
+        action=_MetresToMm,
+        metavar="METRES",
+        help="deprecated: the square edge in metres",
+    )
+    marker = p.add_mutually_exclusive_group()
+    marker.add_argument("--marker-mm", type=float, metavar="MM", help="charuco: marker edge, mm")
+    marker.add_argument(
+        "--marker-m",
+        dest="marker_mm",
+        type=float,
+        action=_MetresToMm,
+        metavar="METRES",
+        help="deprecated: the marker edge in metres",
+    )
     p.add_argument("--dict", default="DICT_6X6_250", help="charuco: ArUco dictionary")
     p.add_argument(
         "--legacy",
@@ -512,7 +544,7 @@ def add_calibrate_parser(subparsers: argparse._SubParsersAction) -> argparse._Su
     )
     cc.add_argument("recording", help="recording of the pivoting coil")
     cc.add_argument("--rig", required=True, help="rig.json with camera poses and the coil's tags")
-    cc.add_argument("--body", default="coil")
+    cc.add_argument("--body", default="coil", help="the rig body that was pivoted")
     cc.add_argument(
         "--handle", help="recording pivoting on a mark along the handle: sets +x towards it"
     )
@@ -540,7 +572,7 @@ def add_print_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     t.add_argument("--out", required=True, help=".pdf (vector) or .png")
     t.add_argument("--dpi", type=float, default=DEFAULT_DPI, help="PNG resolution")
-    t.add_argument("--page", choices=tuple(PAGE_SIZES_MM), default="a4")
+    t.add_argument("--page", choices=tuple(PAGE_SIZES_MM), default="a4", help="paper size")
     t.add_argument("--no-labels", action="store_true", help="no id under each tag")
     t.set_defaults(func=_cmd_print_tags)
 

@@ -117,5 +117,10 @@ def add_register_parser(sub: argparse._SubParsersAction) -> None:
     r.add_argument(
         "--tip-from", help="take tip_pointer from an earlier registration file (no pivot)"
     )
-    r.add_argument("--detector", choices=("apriltag", "opencv"), default="apriltag")
+    r.add_argument(
+        "--detector",
+        choices=("apriltag", "opencv"),
+        default="apriltag",
+        help="AprilTag 3 (the accurate default) or OpenCV's aruco",
+    )
     r.set_defaults(func=_cmd_register)

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 import simplejpeg
 from apiclient import send
-from live import demo_server
 
+from navapp.devtools import demo_server
 from navapp.server.service.latency import LoopLag
 from navapp.server.service.loop_thread import wait_until
 from navapp.server.web.request import MAX_JSON_BYTES

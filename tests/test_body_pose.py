@@ -13,6 +13,7 @@ from navapp.geometry import (
     so3_exp,
     tag_corners_tag,
 )
+from navapp.sim.detections import visible_tag_corners
 from navapp.tracking.body_pose import fuse_joint, fuse_paper, relative_pose, right_perturb
 from navapp.tracking.tag_pose import estimate_tag_pose
 
@@ -55,13 +56,11 @@ HEAD = BodySpec(
 def _views(body, T_world_body, cams, noise_px, rng, corrupt=None):
     views = []
     for name, cam in cams.items():
-        T_cam_world = inv_T(cam.T_world_cam)
-        for tag in body.tags:
-            T_cam_tag = T_cam_world @ T_world_body @ tag.T_body_tag
-            to_cam = -T_cam_tag[:3, 3] / np.linalg.norm(T_cam_tag[:3, 3])
-            if T_cam_tag[:3, 2] @ to_cam < np.cos(np.radians(75)):
-                continue
-            uv = project_points(K, DIST, T_cam_tag, tag_corners_tag(tag.size_m))
+        seen = visible_tag_corners(
+            cam, inv_T(cam.T_world_cam), {body.name: T_world_body}, {body.name: body},
+            facing_max_deg=75, margin_px=None,
+        )  # fmt: skip
+        for tag, _, uv in seen:
             uv = uv + rng.normal(0, noise_px, uv.shape)
             if corrupt == (name, tag.id):
                 uv = uv + np.array([6.0, -4.0])  # a misdetected / moved tag

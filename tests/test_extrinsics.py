@@ -28,19 +28,17 @@ from navapp.geometry import (
     inv_T,
     look_at_T_world_cam,
     make_T,
-    project_points,
     rotation_error_deg,
     so3_exp,
-    tag_corners_tag,
     transform_points,
 )
 from navapp.navigation import coil_in_head
 from navapp.recording import FrameInfo, Recording, RecordingWriter
+from navapp.sim.detections import synthetic_detections, visible_tag_corners
 from navapp.tracking.detect import TagDetection, make_detector
 from navapp.tracking.tracker import Tracker
 
 W, H = 1920, 1080
-FACING_MAX_DEG = 70.0
 
 
 def _tag_on_surface(tag_id: int, size_m: float, origin: np.ndarray, normal: np.ndarray) -> TagSpec:
@@ -107,30 +105,6 @@ def body_poses(rng: np.random.Generator, n_frames: int) -> list[dict[str, np.nda
     return out
 
 
-def _inside(uv: np.ndarray, cam: CameraModel, margin: float) -> bool:
-    lo, hi = uv.min(axis=0), uv.max(axis=0)
-    return bool(
-        np.all(lo >= margin)
-        and hi[0] <= cam.width - 1 - margin
-        and hi[1] <= cam.height - 1 - margin
-    )
-
-
-def visible_tags(
-    rig: Rig, cam: CameraModel, T_cam_world: np.ndarray, T_world_body: dict[str, np.ndarray]
-):
-    """(tag, T_cam_tag, corners_px) of every tag that faces the camera and lies in its image."""
-    for name, body in rig.bodies.items():
-        for tag in body.tags:
-            T_ct = T_cam_world @ T_world_body[name] @ tag.T_body_tag
-            to_cam = -T_ct[:3, 3] / np.linalg.norm(T_ct[:3, 3])
-            if T_ct[2, 3] <= 0.05 or np.degrees(np.arccos(T_ct[:3, 2] @ to_cam)) > FACING_MAX_DEG:
-                continue
-            uv = project_points(cam.K, cam.dist, T_ct, tag_corners_tag(tag.size_m))
-            if _inside(uv, cam, 5.0):
-                yield tag, T_ct, uv
-
-
 def synthesize(
     rig: Rig,
     T_world_cam: dict[str, np.ndarray],
@@ -138,18 +112,19 @@ def synthesize(
     noise_px: float,
     rng: np.random.Generator,
 ) -> list[FrameDetections]:
-    """Detections of every visible tag (``visible_tags``), with Gaussian corner noise."""
-    out = []
-    for f, T_wb in enumerate(poses):
-        cams = {}
-        for cam in rig.cameras:
-            dets = []
-            for tag, _, uv in visible_tags(rig, cam, inv_T(T_world_cam[cam.name]), T_wb):
-                noisy = uv + rng.normal(0.0, noise_px, uv.shape)
-                dets.append(TagDetection(tag.id, noisy, 0, 80.0))
-            cams[cam.name] = tuple(dets)
-        out.append(FrameDetections(f, cams))
-    return out
+    """Detections of every visible tag in every camera and frame, with Gaussian noise."""
+    return [
+        FrameDetections(
+            f,
+            {
+                cam.name: synthetic_detections(
+                    cam, inv_T(T_world_cam[cam.name]), T_wb, rig.bodies, noise_px, rng
+                )
+                for cam in rig.cameras
+            },
+        )
+        for f, T_wb in enumerate(poses)
+    ]
 
 
 def render_image(
@@ -169,7 +144,9 @@ def render_image(
     img = np.full((cam.height * f, cam.width * f), 110, np.uint8)
     S = np.array([[f, 0, 0.5 * (f - 1)], [0, f, 0.5 * (f - 1)], [0, 0, 1.0]])  # low -> high px
     dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
-    tags = sorted(visible_tags(rig, cam, T_cam_world, T_world_body), key=lambda v: -v[1][2, 3])
+    tags = sorted(
+        visible_tag_corners(cam, T_cam_world, T_world_body, rig.bodies), key=lambda v: -v[1][2, 3]
+    )
     for tag, T_ct, _ in tags:
         cell = 12  # marker pixels per cell; 8 cells black square, 1 white cell around
         marker = cv2.aruco.generateImageMarker(dictionary, tag.id, 8 * cell)

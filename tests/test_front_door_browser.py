@@ -7,8 +7,8 @@ import http.server
 import threading
 
 import pytest
-from browser import CHROMIUM, chromium
 
+from navapp.devtools import CHROMIUM, chromium
 from navapp.server.launch import demo_app
 from navapp.server.service.loop_thread import AppThread, wait_until
 from navapp.server.web.server import Server

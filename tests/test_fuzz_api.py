@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 import simplejpeg
 from apiclient import JSON, Answer, send
-from live import demo_server
 
+from navapp.devtools import demo_server
 from navapp.server.service.loop_thread import wait_until
 from navapp.server.web.server import Server
 

@@ -29,7 +29,7 @@ from navapp.cli import main
 from navapp.config import load_rig
 
 CHESS = BoardSpec("chessboard", 9, 6, 0.025)
-CHESS_ARGS = ["--board", "chessboard", "--cols", "9", "--rows", "6", "--square-m", "0.025"]
+CHESS_ARGS = ["--board", "chessboard", "--cols", "9", "--rows", "6", "--square-mm", "25"]
 CHARUCO = BoardSpec("charuco", 5, 7, 0.04, 0.02, "DICT_6X6_250")
 
 
@@ -169,10 +169,10 @@ def test_images_without_a_board(tmp_path, capsys):
 
 def test_board_of_the_wrong_size(left_images, capsys):
     files = list(map(str, left_images))
-    smaller = ["--board", "chessboard", "--cols", "8", "--rows", "6", "--square-m", "0.025"]
+    smaller = ["--board", "chessboard", "--cols", "8", "--rows", "6", "--square-mm", "25"]
     assert main(["calibrate", "intrinsics", *files, *smaller]) == 2
     _one_line_error(capsys, "left02.jpg", "larger than the chessboard 8x6", "--cols/--rows")
-    larger = ["--board", "chessboard", "--cols", "10", "--rows", "7", "--square-m", "0.025"]
+    larger = ["--board", "chessboard", "--cols", "10", "--rows", "7", "--square-mm", "25"]
     assert main(["calibrate", "intrinsics", *files, *larger]) == 2
     _one_line_error(capsys, "no chessboard 10x7", "--cols 9 --rows 6")
 
@@ -386,7 +386,7 @@ def test_stereo_folder_calibrates_the_left_camera(shared_data, tmp_path, capsys)
     folder = shared_data / "calibration" / "opencv_stereo_chessboard"
     out = tmp_path / "cam.yml"
     args = ["calibrate", "intrinsics", str(folder), "--board", "chessboard", "--cols", "9"]
-    assert main([*args, "--rows", "6", "--square-m", "0.025", "--out", str(out)]) == 0
+    assert main([*args, "--rows", "6", "--square-mm", "25", "--out", str(out)]) == 0
     assert "calibrating the left camera" in capsys.readouterr().err
     got = load_intrinsics(out)
     ref = cv2.FileStorage(str(folder / "left_intrinsics.yml"), cv2.FILE_STORAGE_READ)

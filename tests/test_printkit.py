@@ -173,7 +173,7 @@ def test_charuco_board_matches_opencv_rendering():
 @pytest.mark.parametrize(
     "args",
     [
-        ["--board", "chessboard", "--cols", "9", "--rows", "6", "--square-m", "0.025"],
+        ["--board", "chessboard", "--cols", "9", "--rows", "6", "--square-mm", "25"],
         [
             "--board",
             "charuco",
@@ -181,10 +181,10 @@ def test_charuco_board_matches_opencv_rendering():
             "5",
             "--rows",
             "7",
-            "--square-m",
-            "0.035",
-            "--marker-m",
-            "0.02",
+            "--square-mm",
+            "35",
+            "--marker-mm",
+            "20",
         ],
     ],
 )
@@ -227,13 +227,16 @@ def test_board_pdf_and_page_errors(tmp_path, capsys):
         "0.02",
     ]
     assert main(["print-board", *args, "--out", str(out)]) == 2  # 200x280 mm: not on A4
-    assert "--page fit" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "--page fit" in err  # and the old metres spelling still works, with a notice:
+    assert "navapp: --square-m (metres) is deprecated; use --square-mm 40 (millimetres)" in err
+    assert "--marker-m (metres) is deprecated; use --marker-mm 20" in err
     assert main(["print-board", *args, "--page", "fit", "--out", str(out)]) == 0
     ((box, rects),) = _pdf_pages(out.read_bytes())
     page = board_pages(BoardSpec("charuco", 5, 7, 0.04, 0.02), page="fit")[0]
     assert box[2] * PT_M == pytest.approx(page.width_m, abs=1e-6)
     assert len(rects) > 17 * 6
-    with pytest.raises(BoardError, match="--marker-m"):
+    with pytest.raises(BoardError, match="--marker-mm"):
         BoardSpec("charuco", 5, 7, 0.04)
     with pytest.raises(BoardError, match="--dict"):
         BoardSpec("charuco", 5, 7, 0.04, 0.02, "DICT_NOPE")
@@ -247,8 +250,8 @@ def test_board_pdf_and_page_errors(tmp_path, capsys):
                 "1",
                 "--rows",
                 "6",
-                "--square-m",
-                "0.02",
+                "--square-mm",
+                "20",
                 "--out",
                 str(tmp_path / "b.png"),
             ]

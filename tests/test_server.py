@@ -19,15 +19,13 @@ import pytest
 import trimesh
 import viser
 import websockets
-from live import demo_server
 
+from navapp.devtools import demo_server
 from navapp.geometry import (
     inv_T,
     look_at_T_world_cam,
     project_points,
     quat_wxyz_from_R,
-    tag_corners_tag,
-    transform_points,
 )
 from navapp.server.scene.ar import three_js_pixel, virtual_camera
 from navapp.server.service.errors import AppError
@@ -35,6 +33,7 @@ from navapp.server.service.loop_thread import AppThread, wait_until
 from navapp.server.service.mailbox import Broadcast, Mailbox
 from navapp.server.service.views import TAG_BGR, annotate
 from navapp.server.web.server import Server, build_web_app
+from navapp.sim.detections import visible_tag_corners
 
 
 def test_mailbox_keeps_only_the_latest() -> None:
@@ -362,18 +361,19 @@ def test_side_by_side_frame_is_annotated(service) -> None:
             hits += bool(np.any(np.abs(patch - TAG_BGR).max(axis=1) < 40))
         return hits / len(pts)
 
-    ids = [d.tag_id for d in st.result.cameras["cam0"].detections if d.tag_id in head]
-    for tag_id in ids:
-        tag = head[tag_id]
-        corners = transform_points(st.T_world_head @ tag.T_body_tag, tag_corners_tag(tag.size_m))
-        px = project_points(cam.K, cam.dist, T_cam_world, corners)  # (4, 2)
+    ids = {d.tag_id for d in st.result.cameras["cam0"].detections if d.tag_id in head}
+    projected = visible_tag_corners(
+        cam, T_cam_world, {"head": st.T_world_head}, app.rig.bodies, facing_max_deg=90
+    )
+    checked = [(tag.id, px) for tag, _, px in projected if tag.id in ids]
+    for tag_id, px in checked:
         s = np.linspace(0.1, 0.9, 9)[:, None]
         edges = np.concatenate([px[k] + s * (px[(k + 1) % 4] - px[k]) for k in range(4)])
         centre = px.mean(axis=0)
         out = edges + 8 * (edges - centre) / np.linalg.norm(edges - centre, axis=1)[:, None]
         assert share_green(edges) >= 0.9, (tag_id, share_green(edges))
         assert share_green(out) <= 0.2, (tag_id, share_green(out))
-    assert ids and not np.array_equal(drawn, raw)
+    assert checked and not np.array_equal(drawn, raw)
     with urllib.request.urlopen(f"http://127.0.0.1:{server.port}/api/cameras/cam0/frame.jpg") as r:
         img = cv2.imdecode(np.frombuffer(r.read(), np.uint8), cv2.IMREAD_COLOR)
     assert img.shape == (cam.height, cam.width, 3)

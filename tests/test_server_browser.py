@@ -11,8 +11,8 @@ import time
 import cv2
 import numpy as np
 import pytest
-from browser import CHROMIUM, chromium
 
+from navapp.devtools import CHROMIUM, chromium
 from navapp.geometry import look_at_T_world_cam
 from navapp.server.launch import demo_app
 from navapp.server.scene.ar import viser_camera_pose

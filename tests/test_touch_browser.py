@@ -4,9 +4,8 @@ on a tablet viewport in real Chromium (Playwright)."""
 from __future__ import annotations
 
 import pytest
-from browser import CHROMIUM, chromium
-from live import demo_server
 
+from navapp.devtools import CHROMIUM, chromium, demo_server
 from navapp.server.service.loop_thread import wait_until
 
 pytestmark = [

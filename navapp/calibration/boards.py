@@ -75,14 +75,16 @@ class BoardSpec:
                 f"got {self.cols}x{self.rows}"
             )
         if not 1e-3 <= self.square_m <= 1.0:
-            raise BoardError(f"--square-m: {self.square_m:g} m is not a plausible square size")
+            raise BoardError(
+                f"--square-mm: {self.square_m * 1e3:g} mm is not a plausible square size"
+            )
         if self.kind == "charuco":
             if self.marker_m is None:
-                raise BoardError("--marker-m: a ChArUco board needs its marker size")
+                raise BoardError("--marker-mm: a ChArUco board needs its marker size")
             if not 0.2 * self.square_m <= self.marker_m <= 0.9 * self.square_m:
                 raise BoardError(
-                    f"--marker-m: {self.marker_m:g} m must be 0.2 to 0.9 of the square "
-                    f"({self.square_m:g} m)"
+                    f"--marker-mm: {self.marker_m * 1e3:g} mm must be 0.2 to 0.9 of the square "
+                    f"({self.square_m * 1e3:g} mm)"
                 )
             d = aruco_dictionary(self.dictionary)
             need = (self.cols * self.rows) // 2
@@ -121,9 +123,10 @@ class BoardSpec:
     def cli_args(self) -> str:
         """The ``navapp calibrate intrinsics`` options that detect this board."""
         args = f"--board {self.kind} --cols {self.cols} --rows {self.rows}"
-        args += f" --square-m {self.square_m:g}"
+        args += f" --square-mm {self.square_m * 1e3:g}"
         if self.kind == "charuco":
-            args += f" --marker-m {self.marker_m:g} --dict {self.dictionary}"
+            assert self.marker_m is not None
+            args += f" --marker-mm {self.marker_m * 1e3:g} --dict {self.dictionary}"
             if self.legacy:
                 args += " --legacy"
         return args
@@ -191,7 +194,7 @@ def board_pages(spec: BoardSpec, *, page: str = "a4", margin_m: float = 0.008) -
             raise PrintError(
                 f"--page: the {bw * 1e3:.0f} x {bh * 1e3:.0f} mm board needs at least "
                 f"{need_w * 1e3:.0f} x {need_h * 1e3:.0f} mm with its white border; "
-                f"use a larger --page, --page fit, or a smaller --square-m"
+                f"use a larger --page, --page fit, or a smaller --square-mm"
             )
     x0 = (width - bw) / 2
     y0 = HEADER_M + quiet + (height - need_h) / 2

@@ -641,7 +641,7 @@ def calibrate_views(
         raise CalibrationError(f"{source}: calibration diverged (non-finite result)")
     if max_rms_px is not None and rms > max_rms_px:
         hint = "--cols/--rows" + (
-            " and --marker-m/--legacy" if board and board.kind == "charuco" else ""
+            " and --marker-mm/--legacy" if board and board.kind == "charuco" else ""
         )
         raise CalibrationError(
             f"{source}: RMS reprojection error {rms:.1f} px (a good calibration has 0.1-1 px): "
