@@ -21,10 +21,23 @@ const navapp = {
     } catch (e) { navapp.say(`pulse not logged: ${e.message}`, true); }
   },
   say(text, warn) {
+    navapp.sayParts([text], warn);
+  },
+  // The status line in parts that wrap whole (a 390 px phone shows each on its own line).
+  sayParts(parts, warn) {
     const s = document.getElementById("status");
     if (!s) return;
-    s.textContent = text; s.className = warn ? "warn" : "";
+    s.replaceChildren(...parts.map((p) => Object.assign(document.createElement("span"), {textContent: p})));
+    s.className = warn ? "warn" : "";
   },
+  // Tracking rate and drops: "29.7 frame sets/s · 312 dropped (1.3 %)".
+  rateText(msg) {
+    const dropped = msg.frames_dropped || 0;
+    const seen = msg.frames_tracked + dropped;
+    const share = seen ? (100 * dropped) / seen : 0;
+    return `${navapp.fmt(msg.tracking_hz)} frame sets/s · ${dropped} dropped (${navapp.fmt(share)} %)`;
+  },
+  DROPS_WARN_SHARE: 10,  // % of captured frame sets: the machine cannot keep up
   // The push channel (docs/live.md): every tracked frame's guidance and the app's events.
   // Reconnects by itself; ``onMessage(msg, arrivedMs)`` gets each message and the page's
   // performance.now() at its arrival.
@@ -78,7 +91,9 @@ const navapp = {
     const cams = Object.entries(l.msg.cameras).map(([k, c]) => `${k}: ${c}`).join(" · ");
     const bodies = Object.entries(l.msg.bodies).map(([k, b]) => `${k}: ${b ? "tracked" : "⚠ lost"}`).join(" · ");
     const lost = Object.values(l.msg.cameras).some((c) => c === "no frame");
-    navapp.say(`${cams} | ${bodies} | ${l.msg.frames_tracked} frames · frame ${l.msg.frame}`, lost);
+    const m = l.msg, seen = m.frames_tracked + (m.frames_dropped || 0);
+    const dropping = seen > 0 && (100 * (m.frames_dropped || 0)) / seen > navapp.DROPS_WARN_SHARE;
+    navapp.sayParts([cams, bodies, navapp.rateText(m), `${m.frames_tracked} tracked · frame ${m.frame}`], lost || dropping);
   },
   async cameraPicker(select, onChange) {
     const st = await navapp.json("/api/status");

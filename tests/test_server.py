@@ -29,9 +29,11 @@ from navapp.geometry import (
 )
 from navapp.server.scene.ar import three_js_pixel, virtual_camera
 from navapp.server.service.errors import AppError
+from navapp.server.service.latency import TrackingRate
 from navapp.server.service.loop_thread import AppThread, wait_until
 from navapp.server.service.mailbox import Broadcast, Mailbox
 from navapp.server.service.views import TAG_BGR, annotate
+from navapp.server.web.live_channel import state_message
 from navapp.server.web.server import Server, build_web_app
 from navapp.sim.detections import visible_tag_corners
 
@@ -133,6 +135,22 @@ def test_status_reports_cameras_and_bodies(service) -> None:
     assert st["registration"]["source"].startswith("simulated")
     code, page = 0, urllib.request.urlopen(f"http://127.0.0.1:{server.port}/").read()
     assert b"/viser/" in page
+    # The footer's figures: the rate and the drops, in the status and on the live channel.
+    assert st["tracking_hz"] > 0 and st["frames_dropped"] >= 0
+    msg = state_message(server.app, server.app.state)
+    assert msg["tracking_hz"] > 0 and msg["frames_dropped"] == server.app.frames.dropped
+
+
+def test_tracking_rate_counts_the_last_window_and_falls_to_zero() -> None:
+    rate = TrackingRate(window_s=2.0)
+    assert rate.hz(0.0) == 0.0
+    for k in range(100):  # 25 frame sets/s for 4 s
+        rate.tracked(k * 0.04)
+    assert rate.hz(3.96) == pytest.approx(25.0)
+    for k in range(10):  # then 5/s
+        rate.tracked(4.0 + k * 0.2)
+    assert rate.hz(6.0) == pytest.approx(5.0)  # the window holds only the last 10
+    assert rate.hz(8.0) == 0.0  # nothing tracked for 2 s
 
 
 def test_click_on_screen_marks_target_on_cortex_under_pixel(service) -> None:

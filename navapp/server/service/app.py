@@ -38,7 +38,7 @@ from navapp.memory import release_periodically
 from navapp.pipeline import NavigationPipeline, NavState, mri_ray
 from navapp.server.service.calibrate import CalibrationSteps
 from navapp.server.service.errors import AppError, NotFoundError
-from navapp.server.service.latency import LatencyLog, LoopLag
+from navapp.server.service.latency import LatencyLog, LoopLag, TrackingRate
 from navapp.server.service.mailbox import Broadcast, Mailbox
 from navapp.session import (
     AcceptedRegistration,
@@ -145,6 +145,7 @@ class NavApp:
         self.listeners: list[Callable[[str], None]] = []  # "targets", "registration", "pulse"
         self.loop: asyncio.AbstractEventLoop | None = None
         self.frames_tracked = 0
+        self.tracking_rate = TrackingRate()
         self.started_s = clock.now_s()
         self.errors: deque[str] = deque(maxlen=50)
         self.session_dir = Path(session_dir) if session_dir else None
@@ -268,6 +269,7 @@ class NavApp:
                 self.errors.append(f"tracking frame {fs.index}: {e!r}")
                 continue
             self.frames_tracked += 1
+            self.tracking_rate.tracked(self.clock.now_s())
             self.latency.add("tracked", state.latency_ms)
             self.states.publish(state)
             if self.recorder is not None:
@@ -728,6 +730,7 @@ class NavApp:
             "uptime_s": uptime,
             "frames_tracked": self.frames_tracked,
             "frames_dropped": self.frames.dropped,
+            "tracking_hz": round(self.tracking_rate.hz(self.clock.now_s()), 2),
             "cameras": cams,
             "bodies": bodies,
             "navigation": None if st is None else self._navigation_json(st),

@@ -1,5 +1,6 @@
-"""How late the app is: capture-to-stage latencies of the recent frames, and how late its
-event loop wakes (``/api/status`` reports both; benchmarks read them)."""
+"""How late the app is: capture-to-stage latencies of the recent frames, how late its
+event loop wakes, and how many frame sets it tracks a second (``/api/status`` reports
+them; benchmarks read them)."""
 
 from __future__ import annotations
 
@@ -31,6 +32,29 @@ class LatencyLog:
                     "p95_ms": float(np.percentile(a, 95)),
                 }
         return out
+
+
+class TrackingRate:
+    """Frame sets tracked per second over the last ``window_s``: with the mailbox's drop
+    count it tells a loaded machine (fewer tracked, more dropped) from a healthy one, which
+    the running count of tracked frames alone hides."""
+
+    def __init__(self, window_s: float = 2.0) -> None:
+        self.window_s = window_s
+        self._times: deque[float] = deque(maxlen=10_000)
+
+    def tracked(self, t_s: float) -> None:
+        """One frame set was tracked at ``t_s`` (session clock, seconds)."""
+        self._times.append(t_s)
+        while t_s - self._times[0] > self.window_s:
+            self._times.popleft()
+
+    def hz(self, now_s: float) -> float:
+        """The rate over the window ending ``now_s``; 0 once tracking has stopped."""
+        recent = [t for t in self._times if now_s - t <= self.window_s]
+        if len(recent) < 2 or recent[-1] <= recent[0]:
+            return 0.0
+        return (len(recent) - 1) / (recent[-1] - recent[0])
 
 
 class LoopLag:

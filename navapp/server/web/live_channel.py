@@ -31,6 +31,8 @@ def state_message(app: NavApp, st: NavState) -> dict:
         **st.guidance.to_json(),
         "pulses": pulse_summary(app.pulses),
         "frames_tracked": app.frames_tracked,
+        "frames_dropped": app.frames.dropped,  # captured, overwritten before tracking
+        "tracking_hz": round(app.tracking_rate.hz(app.clock.now_s()), 2),
         "sent_unix": app.clock.now_unix(),
     }
 
