@@ -52,6 +52,7 @@ def _residual_mm(stdout: str, pivot: str = "centre") -> float:
     return float(m.group(2))
 
 
+@pytest.mark.slow  # rendered recording
 def test_coil_centre_found_from_rendered_pivot(recs, tmp_path, capsys):
     rec = recs / "centre"
     truth = json.loads((rec / "truth" / "coil_pivot.json").read_text())
@@ -80,6 +81,7 @@ def test_coil_centre_found_from_rendered_pivot(recs, tmp_path, capsys):
     )
 
 
+@pytest.mark.slow  # rendered recording
 def test_handle_pivot_turns_x_onto_the_handle(recs, tmp_path, capsys):
     rec = recs / "centre"
     out = tmp_path / "rig.json"

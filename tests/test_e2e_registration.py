@@ -117,6 +117,7 @@ def truth_poses(scene: SimScene, rot_deg: float = 0.1, trans_m: float = 0.2e-3, 
 # ---- the simulated session -------------------------------------------------------
 
 
+@pytest.mark.slow  # rendered recording
 def test_recording_has_the_session_log_and_the_truth(rec, scene):
     steps = load_digitization_log(rec / "session.json")
     assert [s.kind for s in steps] == ["pivot", "fiducial", "fiducial", "fiducial", "scalp", "coil"]
@@ -176,6 +177,7 @@ def test_script_does_not_depend_on_the_image_size(scene):
 # ---- the chain on rendered images --------------------------------------------------
 
 
+@pytest.mark.slow  # rendered recording
 def test_register_then_track_against_truth(rec, registered, tracked, anatomy):
     reg = json.loads(registered.read_text())
     for key in ("T_head_mri", "fre_mm", "icp_rms_mm", "tip_pointer", "pivot_rms_mm"):
@@ -210,6 +212,7 @@ def test_register_then_track_against_truth(rec, registered, tracked, anatomy):
     assert np.median(errs) < 2.0 and np.median(unregistered) > 4.0, (errs, unregistered)
 
 
+@pytest.mark.slow  # rendered recording
 def test_pointer_never_seen_while_pivoting_keeps_the_registration(rec, tracked, tmp_path, capsys):
     """The pivot step logged over frames where the pointer lies out of view."""
     steps = load_digitization_log(rec / "session.json")
@@ -228,6 +231,7 @@ def test_pointer_never_seen_while_pivoting_keeps_the_registration(rec, tracked, 
     assert out.read_text() == before  # the registration already set is still there
 
 
+@pytest.mark.slow  # rendered recording
 def test_register_bad_input_is_one_line(rec, tmp_path, capsys):
     out = tmp_path / "r.json"
     assert main(["register", str(rec), "--out", str(out), "--session", "/nope.json"]) == 2
@@ -242,6 +246,7 @@ def test_register_bad_input_is_one_line(rec, tmp_path, capsys):
     assert not out.exists()
 
 
+@pytest.mark.slow  # rendered recording
 def test_without_a_pointer_body_the_coil_digitizes(rec, tracked, tmp_path, capsys):
     """No 'pointer' in rig.json: the coil's centre is the tool (here it was parked)."""
     copy = tmp_path / "rec"
@@ -388,6 +393,7 @@ def test_session_log_validation():
             parse_digitization_log(data, "s.json")
 
 
+@pytest.mark.slow  # rendered recording
 def test_poses_from_a_track_output(tracked):
     table = poses_from_jsonl(tracked)
     row = next(iter(table.values()))

@@ -324,6 +324,7 @@ def test_spread_frames_covers_the_recording():
     assert spread_frames(frames[:5], 200) == frames[:5]
 
 
+@pytest.mark.slow  # rendered recording
 def test_rendered_recording_without_extrinsics(tmp_path):
     """Detect -> solve on rendered images: conventions of detection and solver agree."""
     rig, truth = make_rig(scale=2 / 3, dist=(0.0, 0.0, 0.0, 0.0, 0.0))
@@ -364,6 +365,7 @@ def sim_recording(tmp_path_factory) -> tuple[Recording, Rig, ExtrinsicsResult]:
     return rec, load_rig(path / "truth" / "rig.json"), estimate_extrinsics(rec)
 
 
+@pytest.mark.slow  # rendered recording
 def test_simulated_noextrinsics_recording_matches_truth(sim_recording):
     rec, truth, res = sim_recording
     assert not rec.rig.has_extrinsics
@@ -395,6 +397,7 @@ def _coil_in_head_errors_mm(rec: Recording, rig: Rig) -> tuple[np.ndarray, np.nd
     return 1000.0 * np.array(trans), 1000.0 * np.array(point)
 
 
+@pytest.mark.slow  # rendered recording
 def test_tracking_without_extrinsics_is_as_accurate_as_with(sim_recording):
     """The issue's acceptance: within a factor 1.5 of tracking with the true extrinsics."""
     rec, truth, res = sim_recording

@@ -196,6 +196,7 @@ def _point_errors_mm(rec: Recording, rig: Rig, truth: dict[int, np.ndarray]) -> 
     return np.array(out)
 
 
+@pytest.mark.slow  # rendered recording
 def test_learned_layout_and_cameras_track_as_well_as_the_known_ones(rendered, tmp_path):
     """Issue 6's acceptance: within a factor 1.5 of tracking with the true layout and poses.
 
@@ -234,6 +235,7 @@ def test_learned_layout_and_cameras_track_as_well_as_the_known_ones(rendered, tm
     assert np.allclose(inv_T(back.cameras[0].T_world_cam), np.eye(4))
 
 
+@pytest.mark.slow  # rendered recording
 def test_check_command_reestimates_only_the_moved_camera(rendered, tmp_path, capsys):
     """`calibrate check --out`: the bumped camera is found and re-placed in the rig's own
     world; the cameras that stayed keep their poses, so registrations stay valid."""

@@ -147,6 +147,7 @@ def _errors(out, truth) -> list[float]:
     return errs
 
 
+@pytest.mark.slow  # rendered recording
 def test_other_renderer_is_tracked_accurately(recording, tmp_path):
     rec, truth = recording
     joint, paper = tmp_path / "joint.jsonl", tmp_path / "paper.jsonl"

@@ -57,6 +57,7 @@ def test_edge_model_follows_the_tag_frame():
     assert len(m.points) > 100
 
 
+@pytest.mark.slow  # rendered recording
 @pytest.mark.timeout(300)
 def test_clean_images_keep_the_detector_corners():
     """No edge shift on a clean image: AprilTag 3.4's corners beat the edge fit, and stay."""
@@ -70,6 +71,7 @@ def test_clean_images_keep_the_detector_corners():
     assert abs(np.median(shifts)) < 0.08
 
 
+@pytest.mark.slow  # rendered recording
 @pytest.mark.timeout(300)
 def test_clipped_whites_are_corrected():
     """Overexposed tags: black squares read small, so corners put tags too far away."""

@@ -128,6 +128,7 @@ def _post(server: Server, path: str, body: dict | None = None) -> tuple[int, dic
         return e.code, json.loads(e.read())
 
 
+@pytest.mark.slow  # rendered recording
 def test_camera_check_finds_the_moved_camera_and_reestimates_it(tmp_path):
     async def main() -> Server:
         app = demo_app(image_scale=1.0, loop_s=1.5, session_dir=tmp_path / "session")

@@ -294,6 +294,7 @@ def pulse_until(demo: Demo, stop: threading.Event, r: int, acked: list[str]) -> 
         i += 1
 
 
+@pytest.mark.slow  # navapp demo subprocesses, killed and restarted
 def test_sigkill_while_pulsing_loses_at_most_the_pulse_in_flight(tmp_path: Path) -> None:
     rng = random.Random(6)
     folder = tmp_path / "session"

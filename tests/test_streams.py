@@ -457,6 +457,7 @@ def mm(T: np.ndarray) -> np.ndarray:
     return out
 
 
+@pytest.mark.slow  # the in-process demo renders its whole clip first
 def test_three_clients_each_get_matching_poses_while_bad_clients_do_not_slow_them(live) -> None:
     th, lv = live
     hub, app = lv.hub, lv.app
@@ -541,6 +542,7 @@ def test_three_clients_each_get_matching_poses_while_bad_clients_do_not_slow_the
         igc.close()
 
 
+@pytest.mark.slow  # the in-process demo renders its whole clip first
 def test_commands_set_target_log_pulse_and_rate(live) -> None:
     th, lv = live
     hub, app = lv.hub, lv.app
@@ -593,6 +595,7 @@ def test_commands_set_target_log_pulse_and_rate(live) -> None:
         igc.close()
 
 
+@pytest.mark.slow  # the in-process demo renders its whole clip first
 def test_a_port_in_use_turns_that_stream_off_not_the_app(live) -> None:
     th, lv = live
 
@@ -615,6 +618,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow  # a navapp demo subprocess
 def test_navapp_demo_serves_both_streams() -> None:
     port, uport, iport = free_port(), free_port(), free_port()
     cmd = [sys.executable, "-m", "navapp.cli", "demo", "--host", "127.0.0.1", "--port",
