@@ -409,6 +409,20 @@ class _MetresToMm(argparse.Action):
         setattr(namespace, self.dest, values * 1e3)
 
 
+def _add_size_mm(p: argparse.ArgumentParser, name: str, help: str, required: bool = False) -> None:
+    """``--NAME-mm``, and the deprecated ``--NAME-m`` (metres) read into the same field."""
+    group = p.add_mutually_exclusive_group(required=required)
+    group.add_argument(f"--{name}-mm", type=float, metavar="MM", help=help)
+    group.add_argument(
+        f"--{name}-m",
+        dest=f"{name}_mm",
+        type=float,
+        action=_MetresToMm,
+        metavar="METRES",
+        help=f"deprecated: the {name} edge in metres",
+    )
+
+
 def _add_board_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--board", choices=BOARD_KINDS, required=True, help="chessboard or ChArUco")
     p.add_argument(
@@ -423,26 +437,8 @@ def _add_board_args(p: argparse.ArgumentParser) -> None:
         required=True,
         help="chessboard: inner corners down; charuco: squares down",
     )
-    square = p.add_mutually_exclusive_group(required=True)
-    square.add_argument("--square-mm", type=float, metavar="MM", help="square edge, mm")
-    square.add_argument(
-        "--square-m",
-        dest="square_mm",
-        type=float,
-        action=_MetresToMm,
-        metavar="METRES",
-        help="deprecated: the square edge in metres",
-    )
-    marker = p.add_mutually_exclusive_group()
-    marker.add_argument("--marker-mm", type=float, metavar="MM", help="charuco: marker edge, mm")
-    marker.add_argument(
-        "--marker-m",
-        dest="marker_mm",
-        type=float,
-        action=_MetresToMm,
-        metavar="METRES",
-        help="deprecated: the marker edge in metres",
-    )
+    _add_size_mm(p, "square", "square edge, mm", required=True)
+    _add_size_mm(p, "marker", "charuco: marker edge, mm")
     p.add_argument("--dict", default="DICT_6X6_250", help="charuco: ArUco dictionary")
     p.add_argument(
         "--legacy",

@@ -67,6 +67,7 @@ SHELL = (
     "navapp.cli_register",
     "navapp.demo",
     "navapp.bench",
+    "navapp.devtools",
 )
 SIM = "navapp.sim"
 # Besides the simulator itself, tests and benchmarks: the CLI (`navapp simulate`), the

@@ -3,9 +3,9 @@
 Scanned: Markdown (links, and paths anywhere in the text), the comments and docstrings of
 Python files, and TOML comments. A path is checked when it names a folder of this
 repository (``docs/design.md``, ``navapp/sim/``) or of the package written from inside it
-(``server/live.py`` for ``navapp/server/live.py``); a bare ``NAME.md`` or ``NAME.py`` must
-be some file of that name. Everything else (``REC/rig.json``, ``poses.jsonl``, URLs,
-globs) names files of the user's, not of the repository, and is left alone.
+(``server/live.py`` for ``navapp/server/live.py``); a bare Markdown or Python file
+name (no folder) must be some file of that name. Everything else (``REC/rig.json``,
+``poses.jsonl``, URLs, globs) names the user's files, not the repository's: left alone.
 """
 
 from __future__ import annotations
