@@ -197,24 +197,29 @@ def distort_normalized_with_jacobian(xy: Array, dist: Array) -> tuple[Array, Arr
 def _lens_polynomial(xy: Array, dist: Array, with_jacobian: bool) -> tuple[Array, Array | None]:
     """The one copy of OpenCV's radial, tangential and thin-prism polynomial."""
     d = np.asarray(dist, dtype=float)
+    if d.ndim == 2 and d.shape[1] == 1:
+        d = d.ravel()  # OpenCV's column vector (calibrateCamera), one lens
     if d.shape[-1:] != (LENS_COEFFICIENTS,):
         padded = np.zeros(d.shape[:-1] + (LENS_COEFFICIENTS,))
         padded[..., : d.shape[-1]] = d
         d = padded
-    if np.any(d[..., 12:]):
+    if d[..., 12:].any():
         raise ValueError("tilted sensor model (tauX, tauY) is not supported")
-    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = np.moveaxis(d[..., :12], -1, 0)
-    rational, prism = bool(np.any(d[..., 5:8])), bool(np.any(d[..., 8:12]))
+    k1, k2, p1, p2, k3 = (d[..., i] for i in range(5))
+    rational, prism = bool(d[..., 5:8].any()), bool(d[..., 8:12].any())
     x = xy[..., 0]
     y = xy[..., 1]
     r2 = x * x + y * y
-    num = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6)) if rational else 1.0
-    radial = num / den
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    if rational:  # k4 k5 k6: the denominator of OpenCV's rational model
+        k4, k5, k6 = (d[..., i] for i in range(5, 8))
+        den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
+        radial = radial / den
     xy2 = 2 * x * y
     xd = x * radial + p1 * xy2 + p2 * (r2 + 2 * x * x)
     yd = y * radial + p1 * (r2 + 2 * y * y) + p2 * xy2
     if prism:
+        s1, s2, s3, s4 = (d[..., i] for i in range(8, 12))
         xd = xd + r2 * (s1 + s2 * r2)
         yd = yd + r2 * (s3 + s4 * r2)
     xyd = np.stack([xd, yd], axis=-1)
