@@ -12,7 +12,7 @@ test fails on
 - a part of navapp in no layer below (or a layer naming a module that is gone);
 - an error class that derives from ``ValueError`` but not from ``navapp.errors.UserError``.
 
-Importing ``navapp.a.b`` runs ``navapp/a/__init__.py`` first, so it is an edge to both.
+Importing ``navapp.a.b`` runs the ``__init__.py`` of ``navapp.a`` first: an edge to both.
 
 Imports under ``if TYPE_CHECKING:`` are never executed, so they make no cycle; they still
 say which layer knows which.
@@ -148,7 +148,7 @@ def imports_of(name: str, path: Path) -> list[Import]:
             known = _known(t) if t.split(".")[0] == "navapp" else None
             if known is None:
                 continue
-            # Importing navapp.a.b runs navapp/a/__init__.py first (unless we are inside a).
+            # Importing navapp.a.b runs the __init__.py of navapp.a first (unless we are inside a).
             parts = known.split(".")
             for n in range(2, len(parts) + 1):
                 target = ".".join(parts[:n])
