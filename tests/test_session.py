@@ -244,9 +244,9 @@ class Demo:
         self.stderr: list[str] = []
         lines: queue.Queue[str | None] = queue.Queue()
         threading.Thread(target=self._pump, args=(self.proc.stdout, lines.put), daemon=True).start()
-        keep = self.stderr.append
+        self._heard = threading.Condition()
         threading.Thread(
-            target=self._pump, args=(self.proc.stderr, lambda ln: ln and keep(ln)), daemon=True
+            target=self._pump, args=(self.proc.stderr, self._keep), daemon=True
         ).start()
         self.url = ""
         while not self.url:  # however long a loaded machine takes, until it says or exits
@@ -256,6 +256,20 @@ class Demo:
                 raise AssertionError(f"demo did not start: {''.join(self.stderr)[-2000:]}")
             if line.startswith("navapp: open "):
                 self.url = line.split()[-1].rstrip("/")
+
+    def _keep(self, line: str | None) -> None:
+        if line is not None:
+            with self._heard:
+                self.stderr.append(line)
+                self._heard.notify_all()
+
+    def said(self, fragment: str, timeout_s: float = 60.0) -> bool:
+        """Whether stderr has, or gets, a line with ``fragment``: it is read apart from
+        stdout, so what the app printed before its URL may be read after it."""
+        with self._heard:
+            return self._heard.wait_for(
+                lambda: any(fragment in ln for ln in self.stderr), timeout_s
+            )
 
     @staticmethod
     def _pump(stream, put) -> None:
@@ -353,7 +367,7 @@ def test_sigkill_while_pulsing_loses_at_most_the_pulse_in_flight(tmp_path: Path)
         demo = Demo(folder)
         labels = [p["label"] for p in demo.call("/api/pulses")[1]]
         assert labels == acked[:1] + acked[2:]
-        assert any(f"{path}: line {k + 1}: checksum mismatch" in ln for ln in demo.stderr)
+        assert demo.said(f"{path}: line {k + 1}: checksum mismatch")
         st = demo.call("/api/status")[1]
         assert st["targets"] == before["targets"]
         assert any("checksum mismatch" in e for e in st["errors"])

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -148,14 +147,10 @@ def test_journal_one_record_ahead_of_the_sidecar_is_the_crash_window(tmp_path: P
 
 
 # ---- acceptance: the real demo process and the export command ----------------------------
-def said(demo: Demo, start: str, timeout_s: float = 10.0) -> list[str]:
+def said(demo: Demo, start: str) -> list[str]:
     """The demo's stderr lines starting so (waiting for its reader thread to catch up)."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        lines = [ln for ln in demo.stderr if ln.startswith(start)]
-        if lines or time.monotonic() > deadline:
-            return lines
-        time.sleep(0.05)
+    demo.said(start)
+    return [ln for ln in demo.stderr if ln.startswith(start)]
 
 
 def export_session(folder: Path, out: Path) -> subprocess.CompletedProcess:
