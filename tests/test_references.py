@@ -3,9 +3,10 @@
 Scanned: Markdown (links, and paths anywhere in the text), the comments and docstrings of
 Python files, and TOML comments. A path is checked when it names a folder of this
 repository (``docs/design.md``, ``navapp/sim/``) or of the package written from inside it
-(``server/live.py`` for ``navapp/server/live.py``); a bare Markdown or Python file
+(``cameras/webcam.py`` for ``navapp/cameras/webcam.py``); a bare Markdown or Python file
 name (no folder) must be some file of that name. Everything else (``REC/rig.json``,
-``poses.jsonl``, URLs, globs) names the user's files, not the repository's: left alone.
+``poses.jsonl``, URLs, globs, the script of a ``python NAME.py`` example) names the
+user's files, not the repository's: left alone.
 """
 
 from __future__ import annotations
@@ -90,9 +91,10 @@ def broken_references() -> list[str]:
         for ref in PATH.findall(text):
             if exists(ref, path) is False:
                 bad.append(f"{where}: {ref}")
-        for name in BARE.findall(text):
-            if name not in NAMES:
-                bad.append(f"{where}: {name}")
+        for m in BARE.finditer(text):
+            example = text[max(0, m.start() - 8) : m.start()].endswith(("python ", "python3 "))
+            if m.group(1) not in NAMES and not example:
+                bad.append(f"{where}: {m.group(1)}")
     return sorted(set(bad))
 
 
@@ -105,6 +107,6 @@ def test_the_scan_sees_the_references_it_should() -> None:
     """A sample of real references is found and a made-up one is caught."""
     found = set(PATH.findall(prose(ROOT / "README.md")))
     assert {"docs/design.md", "navapp/geometry.py", "navapp/sim/"} <= found
-    assert exists("server/live.py", ROOT / "docs/design.md")
+    assert exists("cameras/webcam.py", ROOT / "docs/design.md")
     assert exists("docs/nowhere.md", ROOT / "README.md") is False
     assert exists("REC/rig.json", ROOT / "README.md") is None
