@@ -670,7 +670,7 @@ def test_navapp_demo_serves_both_streams() -> None:
         for c in clients:
             c.close()
         proc.terminate()
-        proc.wait(10)
+        proc.wait(120)  # a clean stop, however long a loaded machine takes (it took > 10 s)
     assert proc.returncode == 0, lines[-5:]
 
 
