@@ -242,28 +242,40 @@ class Demo:
             cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1
         )
         self.stderr: list[str] = []
-        lines: queue.Queue[str] = queue.Queue()
+        lines: queue.Queue[str | None] = queue.Queue()
         threading.Thread(target=self._pump, args=(self.proc.stdout, lines.put), daemon=True).start()
+        self._heard = threading.Condition()
         threading.Thread(
-            target=self._pump, args=(self.proc.stderr, self.stderr.append), daemon=True
+            target=self._pump, args=(self.proc.stderr, self._keep), daemon=True
         ).start()
-        deadline = time.monotonic() + 30
         self.url = ""
-        while not self.url:
-            try:
-                line = lines.get(timeout=max(0.1, deadline - time.monotonic()))
-            except queue.Empty:
-                self.kill()
-                raise AssertionError(
-                    f"demo did not start: {''.join(self.stderr)[-2000:]}"
-                ) from None
+        while not self.url:  # however long a loaded machine takes, until it says or exits
+            line = lines.get()
+            if line is None:
+                self.proc.wait(10)
+                raise AssertionError(f"demo did not start: {''.join(self.stderr)[-2000:]}")
             if line.startswith("navapp: open "):
                 self.url = line.split()[-1].rstrip("/")
+
+    def _keep(self, line: str | None) -> None:
+        if line is not None:
+            with self._heard:
+                self.stderr.append(line)
+                self._heard.notify_all()
+
+    def said(self, fragment: str, timeout_s: float = 60.0) -> bool:
+        """Whether stderr has, or gets, a line with ``fragment``: it is read apart from
+        stdout, so what the app printed before its URL may be read after it."""
+        with self._heard:
+            return self._heard.wait_for(
+                lambda: any(fragment in ln for ln in self.stderr), timeout_s
+            )
 
     @staticmethod
     def _pump(stream, put) -> None:
         for line in stream:
             put(line)
+        put(None)  # end of output: the process has exited
 
     def call(self, path: str, body: bytes | dict | None = None, method: str = "GET"):
         data = json.dumps(body).encode() if isinstance(body, dict) else body
@@ -296,6 +308,7 @@ def pulse_until(demo: Demo, stop: threading.Event, r: int, acked: list[str]) -> 
         i += 1
 
 
+@pytest.mark.slow  # navapp demo subprocesses, killed and restarted
 def test_sigkill_while_pulsing_loses_at_most_the_pulse_in_flight(tmp_path: Path) -> None:
     rng = random.Random(6)
     folder = tmp_path / "session"
@@ -319,7 +332,11 @@ def test_sigkill_while_pulsing_loses_at_most_the_pulse_in_flight(tmp_path: Path)
             stop = threading.Event()
             worker = threading.Thread(target=pulse_until, args=(demo, stop, round_, acked))
             worker.start()
-            time.sleep(rng.uniform(0.2, 0.8))
+            # Killed after a chosen number of acknowledged pulses (not after a time, which a
+            # loaded machine stretches): at least two in all, so one can be damaged below.
+            kill_after = len(acked) + rng.randint(2, 6)
+            while len(acked) < kill_after and worker.is_alive():
+                time.sleep(0.005)
             demo.kill()
             stop.set()
             worker.join(15)
@@ -350,7 +367,7 @@ def test_sigkill_while_pulsing_loses_at_most_the_pulse_in_flight(tmp_path: Path)
         demo = Demo(folder)
         labels = [p["label"] for p in demo.call("/api/pulses")[1]]
         assert labels == acked[:1] + acked[2:]
-        assert any(f"{path}: line {k + 1}: checksum mismatch" in ln for ln in demo.stderr)
+        assert demo.said(f"{path}: line {k + 1}: checksum mismatch")
         st = demo.call("/api/status")[1]
         assert st["targets"] == before["targets"]
         assert any("checksum mismatch" in e for e in st["errors"])
