@@ -186,6 +186,7 @@ def run_tracking_bench(
     variants: tuple[tuple[str, str, bool], ...] = VARIANTS,
 ) -> BenchReport:
     from navapp.offline import offline_pipeline, prepare_rig, track_to_file
+    from navapp.progress import Bar
     from navapp.sim import simulate
 
     workdir.mkdir(parents=True, exist_ok=True)
@@ -193,7 +194,8 @@ def run_tracking_bench(
     for preset in presets:
         rec = workdir / f"{preset}-s{seed}-f{frames}"
         if not (rec / "truth" / "poses.jsonl").exists():
-            simulate(rec, preset, frames, seed)
+            with Bar(frames, f"render {preset}") as bar:
+                simulate(rec, preset, frames, seed, on_frame=lambda _f: bar.update())
         for detector in detectors:
             rig = prepare_rig(rec, detector)
             for label, fusion, still in variants:

@@ -24,6 +24,7 @@ from navapp.config import CameraModel, Rig
 from navapp.frames import DecodedFrames, FrameError, FrameSet, decode_gray
 from navapp.pipeline import NavigationPipeline, NavState
 from navapp.poses_jsonl import pose_line
+from navapp.progress import progress as bar
 from navapp.recording import FrameInfo, Recording
 from navapp.workers import shared_pool
 
@@ -167,8 +168,9 @@ def track_to_file(
     n = len(rec.frames)
     t_start = time.perf_counter()
     t_prev = t_start
+    states = iter_track(rec, pipeline, on_warning=warn)
     with atomicio.atomic_open(out_path) as f:  # under its name only when complete
-        for i, st in enumerate(iter_track(rec, pipeline, on_warning=warn)):
+        for st in bar(states, n, "track", enabled=progress):
             f.write(pose_line(st))
             now = time.perf_counter()
             summary.per_frame_ms.append(1000 * (now - t_prev))
@@ -176,11 +178,5 @@ def track_to_file(
             summary.frames += 1
             for b, p in st.result.bodies.items():
                 summary.frames_with[b] += p is not None
-            if progress and sys.stderr.isatty():
-                done = (i + 1) / n
-                bar = "#" * int(30 * done)
-                print(f"\r[{bar:<30}] {i + 1}/{n} frames", end="", file=sys.stderr, flush=True)
     summary.wall_s = time.perf_counter() - t_start
-    if progress and sys.stderr.isatty():
-        print(file=sys.stderr)
     return summary

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -162,8 +162,10 @@ def collect_detections(
     max_frames: int = 200,
     workers: int | None = None,
     refine: bool = True,
+    on_image: Callable[[], None] | None = None,
 ) -> list[FrameDetections]:
-    """Decode, detect and refine (full frame) every camera's image of frames spread over ``rec``."""
+    """Decode, detect and refine (full frame) every camera's image of frames spread over ``rec``;
+    ``on_image()`` after each image (a progress bar)."""
     rig = rig or rec.rig
     tags = {tid: t for tid, (_, t) in rig.tag_index().items()}
     det = detector if isinstance(detector, TagDetector) else make_detector(detector, tags.keys())
@@ -179,7 +181,11 @@ def collect_detections(
             return None, str(e)
         return detect_refined(det, gray, rig.camera(cam), tags, refine), None
 
-    results = list(shared_pool(workers or os.cpu_count() or 1).map(work, tasks))
+    results = []
+    for r in shared_pool(workers or os.cpu_count() or 1).map(work, tasks):
+        results.append(r)
+        if on_image is not None:
+            on_image()
     out = []
     for k, info in enumerate(frames):
         chunk = results[k * len(names) : (k + 1) * len(names)]
@@ -197,6 +203,7 @@ def estimate_extrinsics(
     workers: int | None = None,
     refine: bool = True,
     huber_px: float = HUBER_PX,
+    on_image: Callable[[], None] | None = None,
 ) -> ExtrinsicsResult:
     """Camera poses (world = cam0) of a recording whose rig lacks them; see the module doc.
 
@@ -205,7 +212,7 @@ def estimate_extrinsics(
     """
     rig = rig or rec.rig
     t0 = time.perf_counter()
-    dets = collect_detections(rec, rig, detector, max_frames, workers, refine)
+    dets = collect_detections(rec, rig, detector, max_frames, workers, refine, on_image)
     t_detect = time.perf_counter() - t0
     res = solve_extrinsics(rig, dets, huber_px=huber_px)
     warnings = tuple(rec.warnings) + tuple(e for d in dets for e in d.errors.values())

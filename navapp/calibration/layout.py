@@ -31,7 +31,7 @@ World = the first camera when the cameras are solved (as in ``calibration.extrin
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
 import cv2
@@ -407,11 +407,12 @@ def estimate_layout(
     max_frames: int = 200,
     workers: int | None = None,
     refine: bool = True,
+    on_image: Callable[[], None] | None = None,
 ) -> LayoutResult:
     """``learn_layout`` on the detections of frames spread over a recording."""
     rig = rig or rec.rig
     t0 = time.perf_counter()
-    dets = collect_detections(rec, rig, detector, max_frames, workers, refine)
+    dets = collect_detections(rec, rig, detector, max_frames, workers, refine, on_image)
     t_detect = time.perf_counter() - t0
     res = learn_layout(rig, dets, body, reference_tag)
     warnings = tuple(rec.warnings) + tuple(e for d in dets for e in d.errors.values())

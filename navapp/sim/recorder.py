@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
@@ -40,9 +41,16 @@ def poses_line(st: SceneState) -> dict:
 
 
 def simulate(
-    out_dir: Path, preset: str | SimParams, frames: int, seed: int, *, image_scale: float = 1.0
+    out_dir: Path,
+    preset: str | SimParams,
+    frames: int,
+    seed: int,
+    *,
+    image_scale: float = 1.0,
+    on_frame: Callable[[int], None] | None = None,
 ) -> None:
-    """Render ``frames`` frames of ``preset`` into ``out_dir`` (which must not hold a recording)."""
+    """Render ``frames`` frames of ``preset`` into ``out_dir`` (which must not hold a recording);
+    ``on_frame(f)`` after each frame is rendered (a progress bar: a render takes seconds)."""
     out_dir = Path(out_dir)
     if frames < 1:
         raise ValueError(f"frames must be at least 1, got {frames}")
@@ -50,10 +58,17 @@ def simulate(
         raise FileExistsError(f"{out_dir}: already holds a recording; choose an empty folder")
     t0 = time.perf_counter()
     with SimScene(preset, seed, image_scale=image_scale) as scene:
-        _write(scene, out_dir, frames, image_scale, t0)
+        _write(scene, out_dir, frames, image_scale, t0, on_frame)
 
 
-def _write(scene: SimScene, out_dir: Path, frames: int, image_scale: float, t0: float) -> None:
+def _write(
+    scene: SimScene,
+    out_dir: Path,
+    frames: int,
+    image_scale: float,
+    t0: float,
+    on_frame: Callable[[int], None] | None = None,
+) -> None:
     """Images, truth lines and scene.json; a frame is encoded while the next one renders."""
     t_setup = time.perf_counter() - t0
     truth_dir = out_dir / "truth"
@@ -80,6 +95,8 @@ def _write(scene: SimScene, out_dir: Path, frames: int, image_scale: float, t0: 
             poses_f.write(json.dumps(poses_line(st)) + "\n")
             cams = {name: tr.to_json() for name, tr in truth.items()}
             vis_f.write(json.dumps({"frame": f, "cameras": cams}) + "\n")
+            if on_frame is not None:
+                on_frame(f)
         if pending is not None:
             pending.result()
     names = scene.rig.camera_names
