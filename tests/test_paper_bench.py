@@ -1,0 +1,99 @@
+"""`navapp bench paper` end to end on a tiny run: every experiment, every file of the report."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import pytest
+
+from navapp.paperbench import scenes
+from navapp.paperbench.run import readme_table, run_paper_bench
+from navapp.sim.presets import DigitizationSpec
+
+# A few frames of each experiment at 0.4 of the cameras' resolution: the wiring, not the
+# figures (those come from `navapp bench paper`, README).
+TINY = replace(
+    scenes.QUICK,
+    distances_m=(0.35, 0.7),
+    frames_per_distance=2,
+    precision_frames=3,
+    dwell_frames=2,
+    move_frames=2,
+    acquisition_frames=5,
+    image_scale=0.4,
+    digitization=DigitizationSpec(
+        pivot_frames=20,
+        pivot_cycles=(1.0, 1.5),
+        move_frames=6,
+        hold_frames=5,
+        early_press_frames=2,
+        sweep_frames=30,
+        sweep_keyframes=16,
+        sweep_turns=2.0,
+        sweep_lifts=1,
+        gap_frames=1,
+    ),
+)
+SECTIONS = ["reprojection", "precision", "stimulation", "acquisition"]
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    base = tmp_path_factory.mktemp("paper")
+    report = run_paper_bench(base / "out", sizes=TINY, workdir=base / "work", command="test")
+    return base, report
+
+
+@pytest.mark.slow
+def test_report_has_every_section_beside_the_papers_figures(run):
+    base, report = run
+    d = json.loads((base / "out" / "report.json").read_text())
+    assert d["kind"] == "navapp-bench-paper/1" and list(d["sections"]) == SECTIONS
+    for key in SECTIONS:
+        s = d["sections"][key]
+        assert s["status"] == "measured" and s["published"], key
+        assert {"joint", "paper"} <= set(s["navapp"]), key
+        for plot in s["plots"]:
+            assert (base / "out" / plot).read_bytes().startswith(b"\x89PNG"), plot
+    assert d["sections"]["reprojection"]["published"]["mean_px"]["cam0"] == 0.063
+    assert d["sections"]["stimulation"]["published"]["mean_error_mm"] == 4.94
+    assert "data:image/png;base64," in (base / "out" / "report.html").read_text()
+    assert set(d["meta"]["timings"]) >= {"1. reprojection", "3. stimulation", "total"}
+
+
+@pytest.mark.slow
+def test_each_experiment_measured_as_the_paper_ran_it(run):
+    base, _ = run
+    s = json.loads((base / "out" / "report.json").read_text())["sections"]
+    rep = s["reprojection"]
+    assert rep["corner_error_vs_truth"]  # the simulator's truth is used
+    assert max(rep["images_per_camera"].values()) <= 2 * 2  # distances x frames
+    assert rep["navapp"]["own pose"]["cam0"]["n"] > 0
+    pre = s["precision"]
+    assert list(pre["positions"]) == ["P1", "P2", "P3", "P4", "P5"]
+    assert all(p["truth"] for p in pre["positions"].values())
+    cells = [c for p in pre["navapp"]["joint"].values() for c in p.values()]
+    assert cells and all(c["distance_mm"]["abs_error"] is not None for c in cells)
+    stim = s["stimulation"]["navapp"]
+    for f in ("joint", "paper"):
+        assert [t["target"] for t in stim[f]["targets"]][:3] == ["A1", "A2", "A3"]
+        assert len(stim[f]["targets"]) == 15
+        assert [b["bin"] for b in stim[f]["bins"]] == ["< 4 mm", "4-6 mm", "> 6 mm"]
+        assert sum(b["count"] for b in stim[f]["bins"]) == stim[f]["n"]
+        assert stim[f]["registration"]["scalp_points"] > 0
+    acq = s["acquisition"]["navapp"]["joint"]
+    assert acq["one_thread"]["n"] == TINY.acquisition_frames
+    assert set(acq["stages_ms"]) == {"decode", "detect", "pose", "fuse", "stimulation"}
+
+
+@pytest.mark.slow
+def test_readme_table_and_a_second_run_reuses_the_recordings(run):
+    base, report = run
+    table = readme_table(report)
+    assert table.startswith("| experiment") and "4.94" in table and "0.063" in table
+    work = sorted(p.name for p in (base / "work").iterdir())
+    mtimes = {p: (base / "work" / p / "frames.csv").stat().st_mtime for p in work}
+    run_paper_bench(base / "again", sizes=TINY, workdir=base / "work")
+    assert sorted(p.name for p in (base / "work").iterdir()) == work
+    assert all((base / "work" / p / "frames.csv").stat().st_mtime == t for p, t in mtimes.items())
