@@ -27,6 +27,7 @@ from navapp.calibration.extrinsics import (
     calibration_record,
     collect_detections,
     estimate_extrinsics,
+    spread_frames,
 )
 from navapp.calibration.intrinsics import (
     DEFAULT_MAX_VIEWS,
@@ -205,10 +206,24 @@ def _flags(args: argparse.Namespace) -> int:
     return flags
 
 
+def _with_progress(frames: FrameSource, desc: str) -> FrameSource:
+    """``frames`` drawing a bar (frames examined) while the board is searched for."""
+    from navapp.progress import progress
+
+    def source(wanted: Collection[str] | None) -> Iterator[tuple[str, Image]]:
+        return progress(frames(wanted), None, desc)
+
+    return source
+
+
 def _cmd_intrinsics(args: argparse.Namespace) -> int:
+    from navapp.report.document import prepare_out_dir
+
     spec = _board_spec(args)
     if args.out:
         check_output_path(args.out)
+    if args.report:
+        prepare_out_dir(args.report)
     if args.max_frames < 3:
         raise CalibrationError(f"--max-frames: {args.max_frames} is too few (at least 3)")
     if bool(args.camera) == bool(args.source):
@@ -220,7 +235,7 @@ def _cmd_intrinsics(args: argparse.Namespace) -> int:
         where = args.source[0] if len(args.source) == 1 else str(Path(args.source[0]).parent)
         frames = open_source(args.source, args.every)
     result = calibrate_intrinsics(
-        frames,
+        _with_progress(frames, "calibrate: find the board"),
         spec,
         flags=_flags(args),
         max_views=args.max_frames,
@@ -228,6 +243,12 @@ def _cmd_intrinsics(args: argparse.Namespace) -> int:
     )
     for line in result.summary_lines():
         print(line)
+    if args.report:
+        from navapp.report.document import write_report
+        from navapp.report.pictures import intrinsics_report
+
+        write_report(intrinsics_report(result, f"navapp calibrate intrinsics {where}"), args.report)
+        print(f"wrote the report to {args.report}")
     if args.out:
         save_calibration(result, args.out)
         print(f"wrote {args.out}")
@@ -282,6 +303,13 @@ def _open_recording(args: argparse.Namespace) -> tuple[Recording, Rig]:
     return rec, load_rig(args.rig) if args.rig else rec.rig
 
 
+def _image_bar(rec: Recording, rig: Rig, max_frames: int, desc: str):
+    """A bar over the images ``collect_detections`` will read (frames x cameras)."""
+    from navapp.progress import Bar
+
+    return Bar(len(spread_frames(rec.frames, max_frames)) * len(rig.cameras), desc, "image")
+
+
 def _with_record(rig: Rig, key: str, record: dict) -> Rig:
     calib = dict(rig.extra.get("calibration") or {})
     calib[key] = record
@@ -290,7 +318,8 @@ def _with_record(rig: Rig, key: str, record: dict) -> Rig:
 
 def _cmd_extrinsics(args: argparse.Namespace) -> int:
     rec, rig = _open_recording(args)
-    res = estimate_extrinsics(rec, rig, max_frames=args.max_frames)
+    with _image_bar(rec, rig, args.max_frames, "calibrate: detect") as bar:
+        res = estimate_extrinsics(rec, rig, max_frames=args.max_frames, on_image=bar.update)
     for line in res.summary_lines():
         print(line)
     for w in res.warnings:
@@ -302,7 +331,15 @@ def _cmd_extrinsics(args: argparse.Namespace) -> int:
 
 def _cmd_layout(args: argparse.Namespace) -> int:
     rec, rig = _open_recording(args)
-    res = estimate_layout(rec, args.body, rig, args.reference_tag, max_frames=args.max_frames)
+    with _image_bar(rec, rig, args.max_frames, "calibrate: detect") as bar:
+        res = estimate_layout(
+            rec,
+            args.body,
+            rig,
+            args.reference_tag,
+            max_frames=args.max_frames,
+            on_image=bar.update,
+        )
     for line in res.summary_lines():
         print(line)
     for w in res.warnings:
@@ -334,9 +371,11 @@ def _cmd_layout(args: argparse.Namespace) -> int:
 def _tracked_poses(path: str, rig: Rig, body: str) -> list:
     """``T_world_body`` of every frame of a recording in which the body is tracked."""
     from navapp.offline import iter_track, offline_pipeline
+    from navapp.progress import progress
 
     rec = Recording.open(path)
-    poses = [st.result.T_world(body) for st in iter_track(rec, offline_pipeline(rig))]
+    states = progress(iter_track(rec, offline_pipeline(rig)), len(rec.frames), "calibrate: track")
+    poses = [st.result.T_world(body) for st in states]
     return [T for T in poses if T is not None]
 
 
@@ -372,7 +411,8 @@ def _cmd_coil_centre(args: argparse.Namespace) -> int:
 
 def _cmd_check(args: argparse.Namespace) -> int:
     rec, rig = _open_recording(args)
-    dets = collect_detections(rec, rig, max_frames=args.max_frames)
+    with _image_bar(rec, rig, args.max_frames, "calibrate: detect") as bar:
+        dets = collect_detections(rec, rig, max_frames=args.max_frames, on_image=bar.update)
     check = check_extrinsics(rig, dets)
     for c in check.cameras:
         print(c.line())
@@ -468,6 +508,12 @@ def add_calibrate_parser(subparsers: argparse._SubParsersAction) -> argparse._Su
     i.add_argument("--fix-k3", action="store_true", help="CALIB_FIX_K3")
     i.add_argument("--fix-principal-point", action="store_true", help="CALIB_FIX_PRINCIPAL_POINT")
     i.add_argument("--rig-camera", metavar="NAME", help="also print a rig.json camera entry")
+    i.add_argument(
+        "--report",
+        metavar="DIR",
+        help="also write report.html, report.json and PNGs: the board corners over the "
+        "image (coverage) and the residual of each view",
+    )
     i.set_defaults(func=_cmd_intrinsics)
 
     a = csub.add_parser("apply", help="put a calibration file's K and dist into a rig.json camera")

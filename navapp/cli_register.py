@@ -52,9 +52,13 @@ def _cmd_register(args: argparse.Namespace) -> int:
     from navapp.anatomy import Anatomy
     from navapp.atomicio import check_writable
     from navapp.offline import iter_track, offline_pipeline, prepare_rig
+    from navapp.progress import progress
     from navapp.recording import Recording
+    from navapp.report.document import prepare_out_dir
 
     check_writable(args.out)  # before the tracking, not after
+    if args.report:
+        prepare_out_dir(args.report)
     rec = Recording.open(args.rec)
     steps = load_digitization_log(args.session or Path(args.rec) / "session.json")
     tool = args.pointer
@@ -78,7 +82,8 @@ def _cmd_register(args: argparse.Namespace) -> int:
             raise DigitizationLogError(f"{args.rec}: no recorded frame lies in a digitization step")
         rig = prepare_rig(args.rec, args.detector)
         states = iter_track(sub, offline_pipeline(rig, detector=args.detector))
-        poses = poses_from_results(st.result for st in states)
+        tracked = progress(states, len(sub.frames), "register: track")
+        poses = poses_from_results(st.result for st in tracked)
     t1 = time.perf_counter()
     anatomy = Anatomy.load_template()
     result = register_digitization(
@@ -88,6 +93,12 @@ def _cmd_register(args: argparse.Namespace) -> int:
     result.write(args.out)
     for line in result.summary_lines():
         print(line)
+    if args.report:
+        from navapp.report.document import write_report
+        from navapp.report.pictures import registration_report
+
+        write_report(registration_report(result, "navapp register " + args.rec), args.report)
+        print(f"wrote the report to {args.report}")
     print(
         f"tracking {t1 - t0:.1f} s ({len(poses)} frames), registration {t2 - t1:.2f} s; "
         f"wrote {args.out}"
@@ -118,4 +129,10 @@ def add_register_parser(sub: argparse._SubParsersAction) -> None:
         "--tip-from", help="take tip_pointer from an earlier registration file (no pivot)"
     )
     r.add_argument("--detector", choices=("apriltag", "opencv"), default="apriltag")
+    r.add_argument(
+        "--report",
+        metavar="DIR",
+        help="also write report.html, report.json and PNGs: the scalp points coloured by "
+        "their distance to the registered scalp, the per-fiducial errors",
+    )
     r.set_defaults(func=_cmd_register)

@@ -145,6 +145,7 @@ class ViewResidual:
     rms_px: float
     n_points: int
     tilt_deg: float  # angle between the board normal and the optical axis
+    corners_px: np.ndarray | None = None  # (n_points, 2): where the view covers the image
 
 
 @dataclass(frozen=True)
@@ -657,7 +658,7 @@ def calibrate_views(
     for v, rv, e in zip(views, rvecs, per_view.ravel(), strict=True):
         R = cv2.Rodrigues(rv)[0]
         tilt = float(np.degrees(np.arccos(np.clip(abs(R[2, 2]), 0.0, 1.0))))
-        residuals.append(ViewResidual(v.source, float(e), len(v.corners_px), tilt))
+        residuals.append(ViewResidual(v.source, float(e), len(v.corners_px), tilt, v.corners_px))
     intr = CameraIntrinsics(image_size[0], image_size[1], K, dist, float(rms), flags)
     cov = coverage(views, image_size)
     result = CalibrationResult(intr, tuple(residuals), std, cov, board=board)
