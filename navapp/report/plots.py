@@ -26,17 +26,13 @@ def png(fig: Figure, dpi: int = 110) -> bytes:
     return buf.getvalue()
 
 
-def _legend_below(fig: Figure, ax, ncol: int = 4) -> None:
-    handles, labels = ax.get_legend_handles_labels()
-    if handles:
-        fig.legend(
-            handles,
-            labels,
-            loc="lower center",
-            ncol=ncol,
-            frameon=False,
-            bbox_to_anchor=(0.5, -0.02),
-        )
+def _log_axis(ax) -> None:
+    """A log y axis labelled in plain numbers (0.05, not 5x10^-2)."""
+    ax.set_yscale("log")
+    plain = FuncFormatter(lambda v, _pos: f"{v:g}")
+    ax.yaxis.set_major_formatter(plain)
+    ax.yaxis.set_minor_formatter(plain)
+    ax.tick_params(axis="y", which="minor", labelsize=7)
 
 
 def box_by_distance(
@@ -47,13 +43,15 @@ def box_by_distance(
     ylabel: str,
     reference: Mapping[str, float] | None = None,
     reference_label: str = "paper",
+    log: bool = True,
 ) -> bytes:
     """Box plots per camera (one panel each) and distance bin, one box per estimator.
 
-    ``per_camera[camera][estimator][bin]`` holds the values of that bin.
+    ``per_camera[camera][estimator][bin]`` holds the values of that bin. A log axis by
+    default: residuals of a few hundredths of a pixel sit beside ones of a pixel.
     """
     cams = list(per_camera)
-    fig = Figure(figsize=(4.2 * max(len(cams), 1), 4.0))
+    fig = Figure(layout="constrained", figsize=(4.2 * max(len(cams), 1), 4.0))
     axes = fig.subplots(1, max(len(cams), 1), sharey=True, squeeze=False)[0]
     edges = np.asarray(bin_edges_mm, float)
     centres = 0.5 * (edges[:-1] + edges[1:])
@@ -91,6 +89,8 @@ def box_by_distance(
                 reference[cam], label=f"{reference_label}: {reference[cam]:g}", **PAPER_STYLE
             )
         ax.set_title(cam)
+        if log:
+            _log_axis(ax)
         ax.set_xlabel("camera-to-tag distance (mm)")
         ax.set_xlim(edges[0] - 10, edges[-1] + 10)
         ax.set_xticks(edges)
@@ -120,7 +120,8 @@ def grouped_bars(
     horizontal reference lines (value, label). Draws into ``ax`` when given."""
     own = ax is None
     if own:
-        fig = Figure(figsize=(max(6.0, 0.55 * len(groups) * max(len(series), 1) + 2), 4.0))
+        width = max(6.0, 0.55 * len(groups) * max(len(series), 1) + 2)
+        fig = Figure(layout="constrained", figsize=(width, 4.0))
         ax = fig.subplots()
     x = np.arange(len(groups))
     n = max(len(series), 1)
@@ -139,11 +140,7 @@ def grouped_bars(
     for value, label in lines:
         ax.axhline(value, label=label, **PAPER_STYLE)
     if log:
-        ax.set_yscale("log")
-        plain = FuncFormatter(lambda v, _pos: f"{v:g}")
-        ax.yaxis.set_major_formatter(plain)
-        ax.yaxis.set_minor_formatter(plain)
-        ax.tick_params(axis="y", which="minor", labelsize=7)
+        _log_axis(ax)
     ax.set_xticks(x)
     ax.set_xticklabels(
         groups, rotation=45 if len(groups) > 6 else 0, ha="right" if len(groups) > 6 else "center"
@@ -167,7 +164,7 @@ def precision_panels(
     title: str,
 ) -> bytes:
     """A row of ``grouped_bars`` panels: (title, ylabel, series, paper band, paper max)."""
-    fig = Figure(figsize=(5.0 * len(panels), 4.2))
+    fig = Figure(layout="constrained", figsize=(5.0 * len(panels), 4.2))
     axes = fig.subplots(1, len(panels), squeeze=False)[0]
     for ax, (ptitle, ylabel, series, band, limit) in zip(axes, panels, strict=True):
         lines = [] if limit is None else [(limit, f"paper: under {limit:g}")]
@@ -198,11 +195,12 @@ def target_errors(
     """Per-target errors, one panel per ``(panel title, {run: errors})``, one bar per run;
     the bin edges and the paper's mean as lines. Untracked targets show no bar."""
     width = max(7.0, 0.45 * len(targets) * max(len(p[1]) for p in panels) + 2)
-    fig = Figure(figsize=(width, 3.6 * len(panels) + 0.4))
+    fig = Figure(layout="constrained", figsize=(width, 3.6 * len(panels) + 0.4))
     axes = fig.subplots(len(panels), 1, squeeze=False)[:, 0]
-    for ax, (ptitle, errors_mm) in zip(axes, panels, strict=True):
+    for k, (ax, (ptitle, errors_mm)) in enumerate(zip(axes, panels, strict=True)):
+        xlabel = "target" if k == len(panels) - 1 else ""
         grouped_bars(
-            targets, errors_mm, title=ptitle, ylabel="error (mm)", xlabel="target", ax=ax, fig=fig
+            targets, errors_mm, title=ptitle, ylabel="error (mm)", xlabel=xlabel, ax=ax, fig=fig
         )
         for value, style in zip(bins_mm, (":", "-."), strict=False):
             ax.axhline(
@@ -227,7 +225,7 @@ def timing(
 ) -> bytes:
     """Left: histogram of the time per frame set (log axis: navapp's milliseconds beside
     the paper's tenths of a second). Right: mean milliseconds per stage, stacked."""
-    fig = Figure(figsize=(11.0, 4.2))
+    fig = Figure(layout="constrained", figsize=(11.0, 4.2))
     ax, bx = fig.subplots(1, 2, gridspec_kw={"width_ratios": [3, 2]})
     all_t = [t for ts in times_ms.values() for t in ts if t > 0]
     lo = min([*all_t, 1000 * paper_range_s[0]]) / 1.5
@@ -281,7 +279,7 @@ def coverage_map(
 ) -> bytes:
     """Every board corner over the image, coloured by its view's RMS residual (px)."""
     w, h = image_size
-    fig = Figure(figsize=(8.0, 8.0 * h / w + 0.9))
+    fig = Figure(layout="constrained", figsize=(8.0, 8.0 * h / w + 0.9))
     ax = fig.subplots()
     pts = [np.asarray(c, float).reshape(-1, 2) for c in corners_px]
     colour = np.concatenate([np.full(len(p), r) for p, r in zip(pts, view_rms_px, strict=True)])
@@ -308,7 +306,7 @@ def scalp_distances(points_head: np.ndarray, distance_mm: np.ndarray, *, title: 
     distance to the registered scalp (mm)."""
     p = 1000.0 * np.asarray(points_head, float).reshape(-1, 3)
     d = np.asarray(distance_mm, float)
-    fig = Figure(figsize=(11.0, 4.8))
+    fig = Figure(layout="constrained", figsize=(11.0, 4.8))
     axes = fig.subplots(1, 2)
     vmax = max(float(np.percentile(d, 98)) if d.size else 1.0, 0.5)
     views = (
