@@ -18,7 +18,6 @@ from pathlib import Path
 import numpy as np
 
 from navapp.anatomy import Anatomy
-from navapp.cameras.recording import Recording
 from navapp.config import Rig
 from navapp.evaluation import metrics
 from navapp.evaluation.sections import (
@@ -30,6 +29,7 @@ from navapp.evaluation.sections import (
 )
 from navapp.evaluation.tracked import TrackedRun, staged_timing, track_run
 from navapp.offline import prepare_rig
+from navapp.recording import Recording
 from navapp.report.document import Report, machine, write_report
 
 STILL_RADIUS_MM = 1.0  # a hand-held coil wanders a few tenths of a mm while "still"

@@ -67,11 +67,22 @@ SHELL = (
     "navapp.cli_register",
     "navapp.demo",
     "navapp.bench",
+    "navapp.progress",
+    "navapp.evaluation",
+    "navapp.report",
+    "navapp.qa",
+    "navapp.paperbench",
 )
 SIM = "navapp.sim"
 # Besides the simulator itself, tests and benchmarks: the CLI (`navapp simulate`), the
 # terminal demo, `navapp bench` and the live demo's wiring (its frame source).
-SIM_USERS = ("navapp.cli", "navapp.demo", "navapp.bench", "navapp.server.launch")
+SIM_USERS = (
+    "navapp.cli",
+    "navapp.demo",
+    "navapp.bench",
+    "navapp.paperbench",
+    "navapp.server.launch",
+)
 
 
 @dataclass(frozen=True)

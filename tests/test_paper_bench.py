@@ -47,7 +47,7 @@ def run(tmp_path_factory):
 
 @pytest.mark.slow
 def test_report_has_every_section_beside_the_papers_figures(run):
-    base, report = run
+    base, _ = run
     d = json.loads((base / "out" / "report.json").read_text())
     assert d["kind"] == "navapp-bench-paper/1" and list(d["sections"]) == SECTIONS
     for key in SECTIONS:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from navapp.anatomy import Anatomy
-from navapp.anatomy.digitize import register_session
+from navapp.anatomy.digitize import register_digitization
 from navapp.cli import main
 from navapp.geometry import make_T, so3_exp
 from navapp.report import plots
@@ -161,10 +161,10 @@ def registration():
                 )
                 for k, T in sc.state(f).T_world_body.items()
             }
-            for f in range(sc.session_frames)
+            for f in range(sc.digitization_frames)
         }
-        steps = sc.session_steps(sc.session_frames)
-    return register_session(poses, steps, Anatomy.load_template(), tool="pointer")
+        steps = sc.digitization_steps(sc.digitization_frames)
+    return register_digitization(poses, steps, Anatomy.load_template(), tool="pointer")
 
 
 def test_registration_report(tmp_path, registration):

@@ -17,13 +17,13 @@ from pathlib import Path
 import numpy as np
 
 from navapp.anatomy import Anatomy
-from navapp.cameras.recording import FrameError, Recording, decode_gray
 from navapp.config import Rig
 from navapp.evaluation.metrics import corner_residual_px
 from navapp.geometry import inv_T, project_points, tag_corners_tag
 from navapp.navigation import Navigator
 from navapp.offline import iter_track
 from navapp.progress import progress
+from navapp.recording import FrameError, Recording, decode_gray
 from navapp.targeting import StimulationPoint
 from navapp.tracking.tag_pose import estimate_tag_pose
 from navapp.tracking.tracker import FrameResult, Tracker

@@ -16,8 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from navapp.anatomy import Anatomy
-from navapp.anatomy.digitize import load_session, register_session
-from navapp.cameras.recording import Recording
+from navapp.anatomy.digitize import load_digitization_log, register_digitization
 from navapp.config import load_rig
 from navapp.evaluation import metrics, published
 from navapp.evaluation.sections import (
@@ -31,9 +30,11 @@ from navapp.evaluation.tracked import FRAME_OFFSET, TrackedRun, concat, staged_t
 from navapp.geometry import inv_T
 from navapp.paperbench import scenes
 from navapp.progress import Bar
+from navapp.recording import Recording
 from navapp.report import plots
 from navapp.report.document import Plot, Section, Table, cell
 from navapp.sim import SimParams, SimScene, simulate
+from navapp.targeting import stimulation_point
 
 FUSIONS = ("joint", "paper")
 
@@ -168,7 +169,7 @@ def _coil_schedule(
     frame -> index of the target the coil rests on (dwells only)."""
     n_targets = len(params.coil_targets)
     with SimScene(params, seed) as sc:
-        c0 = sc.session_frames
+        c0 = sc.digitization_frames
         n = c0 + n_targets * sizes.dwell_frames + (n_targets - 1) * sizes.move_frames + 1
         on = {}
         for f in range(c0, n):
@@ -227,8 +228,8 @@ def _per_target(
 
 
 def _register(rec: Path, run: TrackedRun, anatomy: Anatomy):
-    return register_session(
-        run.pose_table(), load_session(rec / "session.json"), anatomy, tool="pointer"
+    return register_digitization(
+        run.pose_table(), load_digitization_log(rec / "session.json"), anatomy, tool="pointer"
     )
 
 
@@ -261,7 +262,7 @@ def stimulation(
             frames=coil,
             desc=f"coil on the targets ({f})",
         )
-    true_point = {fr: anatomy.stimulation_point(truth[fr], T_true) for fr in coil}
+    true_point = {fr: stimulation_point(anatomy, truth[fr], T_true) for fr in coil}
     dwell = {k: sum(1 for v in on_target.values() if v == k) for k in range(n_targets)}
     per_target = {
         f: _per_target(
@@ -269,7 +270,7 @@ def stimulation(
             on_target,
             true_point,
             dwell,
-            lambda fr, f=f: anatomy.stimulation_point(truth[fr], T_est[f]),
+            lambda fr, f=f: stimulation_point(anatomy, truth[fr], T_est[f]),
         )
         for f in FUSIONS
     }

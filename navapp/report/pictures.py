@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from navapp.anatomy.digitize import SessionRegistration
+from navapp.anatomy.digitize import DigitizationResult
 from navapp.calibration.intrinsics import COVERAGE_GRID, CalibrationResult
 from navapp.report import plots
 from navapp.report.document import Plot, Report, Section, Table, machine
@@ -109,7 +109,7 @@ def intrinsics_report(result: CalibrationResult, command: str = "") -> Report:
     )
 
 
-def registration_report(result: SessionRegistration, command: str = "") -> Report:
+def registration_report(result: DigitizationResult, command: str = "") -> Report:
     """The digitized scalp points coloured by their distance to the registered scalp, and
     the error of each fiducial."""
     icp = result.icp
