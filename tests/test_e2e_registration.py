@@ -31,26 +31,11 @@ from navapp.anatomy.digitize import (
 from navapp.cli import main
 from navapp.geometry import inv_T, make_T, so3_exp, transform_points
 from navapp.sim import SimScene, get_params, simulate
-from navapp.sim.presets import DigitizationSpec, Events
+from navapp.sim.presets import SHORT_DIGITIZATION, Events
 from navapp.targeting import stimulation_point
 
 COIL_FRAMES = 10
-SHORT = replace(
-    get_params("registration"),
-    digitization=DigitizationSpec(
-        pivot_frames=20,
-        pivot_cycles=(1.0, 1.5),
-        move_frames=6,
-        hold_frames=5,
-        early_press_frames=2,
-        sweep_frames=30,
-        sweep_keyframes=16,
-        sweep_turns=2.0,
-        sweep_lifts=1,
-        gap_frames=1,
-    ),
-    events=Events(),
-)
+SHORT = replace(get_params("registration"), digitization=SHORT_DIGITIZATION, events=Events())
 
 
 @pytest.fixture(scope="module")

@@ -3,38 +3,13 @@
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 
 import pytest
 
 from navapp.paperbench import scenes
 from navapp.paperbench.run import readme_table, run_paper_bench
-from navapp.sim.presets import DigitizationSpec
 
-# A few frames of each experiment at 0.4 of the cameras' resolution: the wiring, not the
-# figures (those come from `navapp bench paper`, README).
-TINY = replace(
-    scenes.QUICK,
-    distances_m=(0.35, 0.7),
-    frames_per_distance=2,
-    precision_frames=3,
-    dwell_frames=2,
-    move_frames=2,
-    acquisition_frames=5,
-    image_scale=0.4,
-    digitization=DigitizationSpec(
-        pivot_frames=20,
-        pivot_cycles=(1.0, 1.5),
-        move_frames=6,
-        hold_frames=5,
-        early_press_frames=2,
-        sweep_frames=30,
-        sweep_keyframes=16,
-        sweep_turns=2.0,
-        sweep_lifts=1,
-        gap_frames=1,
-    ),
-)
+TINY = scenes.TINY
 SECTIONS = ["reprojection", "precision", "stimulation", "acquisition"]
 
 

@@ -17,7 +17,7 @@ from navapp.report import plots
 from navapp.report.document import NEEDS_TRUTH, Plot, Report, Section, Table, cell, write_report
 from navapp.report.pictures import registration_report
 from navapp.sim import SimScene, get_params
-from navapp.sim.presets import DigitizationSpec, Events
+from navapp.sim.presets import SHORT_DIGITIZATION, Events
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -134,22 +134,7 @@ def test_calibrate_intrinsics_report(tmp_path, shared_data, capsys):
 @pytest.fixture(scope="module")
 def registration():
     """A registration from the simulated session's true poses with tracking-sized noise."""
-    short = replace(
-        get_params("registration"),
-        digitization=DigitizationSpec(
-            pivot_frames=20,
-            pivot_cycles=(1.0, 1.5),
-            move_frames=6,
-            hold_frames=5,
-            early_press_frames=2,
-            sweep_frames=30,
-            sweep_keyframes=16,
-            sweep_turns=2.0,
-            sweep_lifts=1,
-            gap_frames=1,
-        ),
-        events=Events(),
-    )
+    short = replace(get_params("registration"), digitization=SHORT_DIGITIZATION, events=Events())
     rng = np.random.default_rng(0)
     with SimScene(short, 3, image_scale=0.25) as sc:
         poses = {

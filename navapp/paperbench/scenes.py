@@ -19,6 +19,7 @@ from navapp.sim.bodies import T_head_mesh
 from navapp.sim.presets import (
     PAPER_CAMERAS,
     REGISTRATION_HEAD,
+    SHORT_DIGITIZATION,
     STILL,
     CoilTargetSpec,
     DigitizationSpec,
@@ -71,35 +72,23 @@ class Sizes:
     image_scale: float = 1.0  # of the 1920x1080 cameras (tests render smaller images)
 
 
-FULL = Sizes(
-    distances_m=tuple(np.round(np.linspace(0.30, 0.75, 10), 3)),
-    frames_per_distance=10,  # 100 images per camera, as the paper's 100 samples
-    precision_frames=100,
-    dwell_frames=20,
-    move_frames=15,
-    digitization=DigitizationSpec(),
+FULL = Sizes(  # 100 images per camera, 100 measurements per position, as the paper
+    distances_m=tuple(np.round(np.linspace(0.30, 0.75, 10), 3)), frames_per_distance=10,
+    precision_frames=100, dwell_frames=20, move_frames=15, digitization=DigitizationSpec(),
     acquisition_frames=50,
-)
+)  # fmt: skip
 QUICK = Sizes(
-    distances_m=(0.30, 0.45, 0.60, 0.75),
-    frames_per_distance=5,
-    precision_frames=20,
-    dwell_frames=5,
-    move_frames=6,
-    digitization=DigitizationSpec(
-        pivot_frames=40,
-        pivot_cycles=(1.5, 1.0),
-        move_frames=12,
-        hold_frames=10,
-        early_press_frames=2,
-        sweep_frames=60,
-        sweep_keyframes=30,
-        sweep_turns=3.0,
-        sweep_lifts=1,
-        gap_frames=5,
-    ),
-    acquisition_frames=50,
-)
+    distances_m=(0.30, 0.45, 0.60, 0.75), frames_per_distance=5, precision_frames=20,
+    dwell_frames=5, move_frames=6, acquisition_frames=50,
+    digitization=replace(SHORT_DIGITIZATION, pivot_frames=40, pivot_cycles=(1.5, 1.0),
+                         move_frames=12, hold_frames=10, sweep_frames=60, sweep_keyframes=30,
+                         sweep_turns=3.0, gap_frames=5),
+)  # fmt: skip
+# The wiring, not the figures: a few frames of everything at 0.4 of the resolution (tests).
+TINY = replace(
+    QUICK, distances_m=(0.35, 0.7), frames_per_distance=2, precision_frames=3, dwell_frames=2,
+    move_frames=2, acquisition_frames=5, image_scale=0.4, digitization=SHORT_DIGITIZATION,
+)  # fmt: skip
 
 
 def _target(anatomy: Anatomy, name: str, label: str) -> CoilTargetSpec:

@@ -102,6 +102,14 @@ class DigitizationSpec:
     gap_frames: int = 15  # pointer put down, coil picked up
 
 
+# A few frames of each step (pivot, fiducials, sweep): the session of the registration
+# tests and of the tiny benchmark runs, which check the chain rather than its figures.
+SHORT_DIGITIZATION = DigitizationSpec(
+    pivot_frames=20, pivot_cycles=(1.0, 1.5), move_frames=6, hold_frames=5, early_press_frames=2,
+    sweep_frames=30, sweep_keyframes=16, sweep_turns=2.0, sweep_lifts=1, gap_frames=1,
+)  # fmt: skip
+
+
 @dataclass(frozen=True)
 class CoilPivotSpec:
     """The coil rocked on a divot fixed to the world: the recording ``calibrate coil-centre`` reads.
