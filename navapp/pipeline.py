@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import Executor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -115,6 +115,10 @@ class NavState:
     bodies: dict[str, BodyStatus]
     track_ms: float
     guidance: GuidanceView  # what every screen shows of this frame (navapp/guidance.py)
+    # ms of each part of ``track_ms``: "decode" (0 when given decoded), "track" (the
+    # tracker: detection, per-tag poses, fusion), "navigate" (coil in head, filter,
+    # stimulation point, guidance); navapp bench paper reports them
+    stage_ms: dict[str, float] = field(default_factory=dict)
 
     @property
     def latency_ms(self) -> float:
@@ -213,7 +217,9 @@ class NavigationPipeline:
         t0 = time.perf_counter()
         if decoded is None:
             decoded = fs.decode(self.rig.cameras)
+        t_decoded = time.perf_counter()
         res = self.tracker.process(decoded.images, fs.index, fs.timestamp_s, decoded.errors)
+        t_tracked = time.perf_counter()
         T_hc_raw, cov_raw = coil_in_head(res)
         nf = self.nav.update(T_hc_raw, cov_raw, fs.timestamp_s)
         T_hc, cov, stim, unc = nf.T_head_coil, nf.cov_head_coil, nf.stim, nf.stim_uncertainty
@@ -251,6 +257,7 @@ class NavigationPipeline:
             cameras={k: c.state for k, c in cams.items()},
             bodies={k: b.tracked for k, b in bodies.items()},
         )
+        t_end = time.perf_counter()
         return NavState(  # in field order
             fs.index,
             fs.timestamp_s,
@@ -274,8 +281,13 @@ class NavigationPipeline:
             on,
             cams,
             bodies,
-            1000 * (time.perf_counter() - t0),
+            1000 * (t_end - t0),
             view,
+            {
+                "decode": 1000 * (t_decoded - t0),
+                "track": 1000 * (t_tracked - t_decoded),
+                "navigate": 1000 * (t_end - t_tracked),
+            },
         )
 
 

@@ -6,6 +6,8 @@ seen: the detector's corners, the tag's own IPPE pose from them (what the paper'
 eq. 6 and its per-camera measurements use) and the fused body pose reprojected onto
 them; per frame: the fused poses, the navigated coil and its stimulation point, and
 the time per frame set. ``staged_timing`` times each stage of one frame set on its own.
+Both go through the one navigation pipeline (``NavigationPipeline.step``), as ``navapp
+track`` and the live app do.
 """
 
 from __future__ import annotations
@@ -19,14 +21,15 @@ import numpy as np
 from navapp.anatomy import Anatomy
 from navapp.config import Rig
 from navapp.evaluation.metrics import corner_residual_px
+from navapp.frames import CameraFrame, FrameError, FrameSet
 from navapp.geometry import inv_T, project_points, tag_corners_tag
-from navapp.navigation import Navigator
-from navapp.offline import iter_track
+from navapp.offline import iter_track, offline_pipeline
+from navapp.pipeline import NavigationPipeline
 from navapp.progress import progress
-from navapp.recording import FrameError, Recording, decode_gray
+from navapp.recording import Recording
 from navapp.targeting import StimulationPoint
 from navapp.tracking.tag_pose import estimate_tag_pose
-from navapp.tracking.tracker import FrameResult, Tracker
+from navapp.tracking.tracker import FrameResult
 
 
 @dataclass(frozen=True, eq=False)
@@ -143,6 +146,20 @@ def _subset(rec: Recording, frames: list[int] | None) -> Recording:
     return replace(rec, frames=[f for f in rec.frames if f.index in wanted])
 
 
+def _pipeline(rig: Rig, fusion: str, anatomy, T_head_mri, detector: str, **kw):
+    """The pipeline ``navapp track --fusion FUSION`` runs: the stillness filter with joint
+    fusion, none with the paper's."""
+    return offline_pipeline(
+        rig,
+        anatomy,
+        T_head_mri,
+        detector=detector,
+        fusion=fusion,
+        filter_still=fusion == "joint",
+        **kw,
+    )
+
+
 def track_run(
     rec_path: str | Path,
     rig: Rig,
@@ -154,24 +171,22 @@ def track_run(
     detector: str = "apriltag",
     desc: str = "track",
 ) -> TrackedRun:
-    """Track (a subset of) a recording as ``navapp track --fusion FUSION`` would: the
-    stillness filter with joint fusion, none with the paper's."""
+    """Track (a subset of) a recording through the navigation pipeline, as ``navapp track``
+    does, keeping the samples of every frame."""
     rec = _subset(Recording.open(rec_path), frames)
-    nav = Navigator(anatomy, T_head_mri, filter_still=fusion == "joint")
+    pipeline = _pipeline(rig, fusion, anatomy, T_head_mri, detector)
     run = TrackedRun(fusion, rig, T_world={b: [] for b in rig.bodies})
     t_prev = time.perf_counter()
-    results = iter_track(rec, rig, detector, fusion)
-    for r in progress(results, len(rec.frames), desc):
-        nf = nav.update(r)
+    for st in progress(iter_track(rec, pipeline), len(rec.frames), desc):
         now = time.perf_counter()
         run.frame_ms.append(1000.0 * (now - t_prev))
-        run.frames.append(r.frame)
-        run.timestamps_s.append(r.timestamp_s)
+        run.frames.append(st.index)
+        run.timestamps_s.append(st.timestamp_s)
         for b in rig.bodies:
-            run.T_world[b].append(r.T_world(b))
-        run.T_head_coil.append(nf.T_head_coil)
-        run.stim.append(nf.stim)
-        run.samples.extend(tag_samples(rig, r))
+            run.T_world[b].append(st.result.T_world(b))
+        run.T_head_coil.append(st.T_head_coil)
+        run.stim.append(st.stim)
+        run.samples.extend(tag_samples(rig, st.result))
         t_prev = time.perf_counter()  # the samples' own cost is not navapp's
     return run
 
@@ -189,41 +204,38 @@ def staged_timing(
     T_head_mri: np.ndarray | None = None,
     detector: str = "apriltag",
 ) -> list[dict[str, float]]:
-    """Milliseconds of each stage of each frame set, run one after another on one thread.
+    """Milliseconds of each stage of each frame set through ``NavigationPipeline.step`` on
+    one thread (no worker pool, no decoding ahead).
 
     Sequential on purpose: ``navapp track`` overlaps decoding with detection and spreads
-    cameras over threads, so its per-frame time hides where the time goes. Here each
-    stage is timed alone (``detect`` is the detector; ``pose`` the per-tag IPPE and edge
-    refinement; ``fuse`` the body poses; ``stimulation`` the filter and the cast onto the
-    cortex), and their sum is the latency of one frame set on one core.
+    cameras over threads, so its per-frame time hides where the time goes. From the
+    step's own timings: ``decode`` the cameras' JPEGs, ``detect`` the detector (the sum of
+    the cameras'), ``pose`` the rest of the tracker (per-tag IPPE and edge refinement),
+    ``fuse`` the body poses, ``stimulation`` the rest (coil in head, filter, the cast onto
+    the cortex, guidance); ``total`` their sum, the latency of one frame set on one core.
     """
     rec = _subset(Recording.open(rec_path), frames)
-    tracker = Tracker(rig, detector=detector, fusion=fusion)
-    nav = Navigator(anatomy, T_head_mri, filter_still=fusion == "joint")
+    pipeline = NavigationPipeline(
+        rig, anatomy, T_head_mri, detector=detector, fusion=fusion, filter_still=fusion == "joint"
+    )
     out = []
     for info in rec.frames:
-        t0 = time.perf_counter()
-        images, errors = {}, {}
+        cams = {}
         for cam in rig.cameras:
             try:
-                path, data = rec.read_bytes(info.index, cam.name)
-                images[cam.name] = decode_gray(data, str(path), cam)
+                jpeg, error = rec.read_bytes(info.index, cam.name)[1], None
             except FrameError as e:
-                images[cam.name], errors[cam.name] = None, str(e)
-        t1 = time.perf_counter()
-        cams = tracker.detect_all(images, errors)
-        t2 = time.perf_counter()
-        result = tracker.fuse(info.index, info.timestamp_s, cams)
-        t3 = time.perf_counter()
-        nav.update(result)
-        t4 = time.perf_counter()
-        detect_ms = sum(c.detect_ms for c in cams.values())
+                jpeg, error = None, str(e)
+            cams[cam.name] = CameraFrame(cam.name, info.timestamp_s, jpeg, error=error)
+        st = pipeline.step(FrameSet(info.index, info.timestamp_s, cams))
+        detect_ms = sum(c.detect_ms for c in st.result.cameras.values())
+        fuse_ms = st.result.timings_ms.get("fuse_ms", 0.0)
         stages = {
-            "decode": 1000.0 * (t1 - t0),
+            "decode": st.stage_ms["decode"],
             "detect": detect_ms,
-            "pose": max(1000.0 * (t2 - t1) - detect_ms, 0.0),
-            "fuse": 1000.0 * (t3 - t2),
-            "stimulation": 1000.0 * (t4 - t3),
+            "pose": max(st.stage_ms["track"] - detect_ms - fuse_ms, 0.0),
+            "fuse": fuse_ms,
+            "stimulation": st.stage_ms["navigate"],
         }
         stages["total"] = sum(stages[s] for s in STAGES)
         out.append(stages)
