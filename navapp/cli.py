@@ -84,44 +84,6 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_bench_paper(args: argparse.Namespace) -> int:
-    from navapp.paperbench.run import readme_table, run_paper_bench
-    from navapp.report.document import prepare_out_dir
-
-    prepare_out_dir(args.out)
-    report = run_paper_bench(
-        args.out,
-        quick=args.quick,
-        seed=args.seed,
-        workdir=args.workdir,
-        command="navapp " + " ".join(sys.argv[1:]) if sys.argv[1:] else "navapp bench paper",
-    )
-    print(readme_table(report))
-    print(f"wrote {Path(args.out) / 'report.html'}, report.json and the plots")
-    return 0
-
-
-def _cmd_qa(args: argparse.Namespace) -> int:
-    from navapp.navigation import load_registration
-    from navapp.qa import run_qa
-    from navapp.report.document import prepare_out_dir
-
-    prepare_out_dir(args.out)
-    T_head_mri = load_registration(args.registration) if args.registration else None
-    report = run_qa(
-        args.rec,
-        args.out,
-        fusion=args.fusion,
-        detector=args.detector,
-        T_head_mri=T_head_mri,
-        command="navapp " + " ".join(sys.argv[1:]) if sys.argv[1:] else "navapp qa",
-    )
-    for v in report.verdicts:
-        print(f"{v['camera']}: {v['verdict']}: {v['why']}")
-    print(f"wrote {Path(args.out) / 'report.html'}, report.json and the plots")
-    return 0
-
-
 def _cmd_demo(args: argparse.Namespace) -> int:
     if args.terminal:
         from navapp.demo import run_terminal_demo
@@ -234,39 +196,10 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--workdir", help="where to render the recordings (default: a temp folder)")
     bt.add_argument("--json", help="also write the figures to this JSON file")
     bt.set_defaults(func=_cmd_bench)
-    bp = bsub.add_parser(
-        "paper",
-        help="the paper's four experiments on simulated rigs: report.html, report.json, PNGs",
-    )
-    bp.add_argument("--out", required=True, help="folder for report.html, report.json and PNGs")
-    bp.add_argument(
-        "--quick",
-        action="store_true",
-        help="fewer distances, measurements and frames on each target (minutes, not an hour)",
-    )
-    bp.add_argument("--seed", type=int, default=0, help="seed of the simulated scenes")
-    bp.add_argument(
-        "--workdir",
-        help="keep the rendered recordings here and reuse them next time "
-        "(default: a temporary folder, removed at the end)",
-    )
-    bp.set_defaults(func=_cmd_bench_paper)
+    from navapp.cli_reports import add_bench_paper_parser, add_qa_parser
 
-    q = sub.add_parser(
-        "qa", help="quality check of a recording without truth: report.html, report.json, PNGs"
-    )
-    q.add_argument("rec", help="recording folder (rig.json, frames.csv, <camera>/NNNNNN.jpg)")
-    q.add_argument("--out", required=True, help="folder for report.html, report.json and PNGs")
-    q.add_argument("--fusion", choices=("joint", "paper"), default="joint", help="as navapp track")
-    q.add_argument(
-        "--detector", choices=("apriltag", "opencv"), default="apriltag", help="as navapp track"
-    )
-    q.add_argument(
-        "--registration",
-        help='JSON file {"T_head_mri": 4x4} for the timing of the stimulation point '
-        "(default: identity, template)",
-    )
-    q.set_defaults(func=_cmd_qa)
+    add_bench_paper_parser(bsub)
+    add_qa_parser(sub)
 
     d = sub.add_parser("demo", help="run the whole system on the simulated rig (no camera)")
     _add_serve_options(d)

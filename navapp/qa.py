@@ -20,13 +20,10 @@ import numpy as np
 from navapp.anatomy import Anatomy
 from navapp.config import Rig
 from navapp.evaluation import metrics
-from navapp.evaluation.sections import (
-    StillPosition,
-    acquisition_section,
-    needs_truth_section,
-    precision_section,
-    reprojection_section,
-)
+from navapp.evaluation.acquisition import acquisition_section
+from navapp.evaluation.precision import StillPosition, precision_section
+from navapp.evaluation.reprojection import reprojection_section
+from navapp.evaluation.sections import needs_truth_section
 from navapp.evaluation.tracked import TrackedRun, staged_timing, track_run
 from navapp.offline import prepare_rig
 from navapp.recording import Recording

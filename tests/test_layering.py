@@ -65,6 +65,7 @@ SHELL = (
     "navapp.cli",
     "navapp.cli_calibrate",
     "navapp.cli_register",
+    "navapp.cli_reports",
     "navapp.demo",
     "navapp.bench",
     "navapp.progress",

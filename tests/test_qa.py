@@ -20,19 +20,18 @@ FRAMES = 30
 
 
 @pytest.fixture(scope="module")
-def rec(tmp_path_factory):
-    """A still head and coil (the `static` preset), half size, its truth/ removed."""
-    path = tmp_path_factory.mktemp("qa") / "rec"
-    simulate(path, "static", FRAMES, 2, image_scale=0.5)
-    shutil.rmtree(path / "truth")
-    return path
+def qa_run(tmp_path_factory):
+    """qa on a still head and coil (`static`, half size) whose truth/ was removed."""
+    base = tmp_path_factory.mktemp("qa")
+    simulate(base / "rec", "static", FRAMES, 2, image_scale=0.5)
+    shutil.rmtree(base / "rec" / "truth")
+    assert main(["qa", str(base / "rec"), "--out", str(base / "report")]) == 0
+    return base / "rec", base / "report"
 
 
 @pytest.fixture(scope="module")
-def report(rec, tmp_path_factory):
-    out = tmp_path_factory.mktemp("qa-out") / "report"
-    assert main(["qa", str(rec), "--out", str(out)]) == 0
-    return out
+def report(qa_run):
+    return qa_run[1]
 
 
 @pytest.mark.slow
@@ -72,7 +71,8 @@ def test_qa_measures_the_still_coil_without_truth(report):
 
 
 @pytest.mark.slow
-def test_qa_gives_a_verdict_per_camera(report, rec):
+def test_qa_gives_a_verdict_per_camera(qa_run):
+    rec, report = qa_run
     d = json.loads((report / "report.json").read_text())
     names = [c.name for c in load_rig(rec / "rig.json").cameras]
     assert [v["camera"] for v in d["verdicts"]] == names

@@ -212,7 +212,8 @@ def staged_timing(
     step's own timings: ``decode`` the cameras' JPEGs, ``detect`` the detector (the sum of
     the cameras'), ``pose`` the rest of the tracker (per-tag IPPE and edge refinement),
     ``fuse`` the body poses, ``stimulation`` the rest (coil in head, filter, the cast onto
-    the cortex, guidance); ``total`` their sum, the latency of one frame set on one core.
+    the cortex, guidance); ``total`` their sum, the latency of one frame set on one
+    thread; ``cpu`` that thread's CPU time for the step (the latency on an idle core).
     """
     rec = _subset(Recording.open(rec_path), frames)
     pipeline = NavigationPipeline(
@@ -227,7 +228,9 @@ def staged_timing(
             except FrameError as e:
                 jpeg, error = None, str(e)
             cams[cam.name] = CameraFrame(cam.name, info.timestamp_s, jpeg, error=error)
+        cpu0 = time.thread_time()
         st = pipeline.step(FrameSet(info.index, info.timestamp_s, cams))
+        cpu_ms = 1000.0 * (time.thread_time() - cpu0)
         detect_ms = sum(c.detect_ms for c in st.result.cameras.values())
         fuse_ms = st.result.timings_ms.get("fuse_ms", 0.0)
         stages = {
@@ -238,5 +241,6 @@ def staged_timing(
             "stimulation": st.stage_ms["navigate"],
         }
         stages["total"] = sum(stages[s] for s in STAGES)
+        stages["cpu"] = cpu_ms
         out.append(stages)
     return out

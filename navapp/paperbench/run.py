@@ -17,7 +17,7 @@ from pathlib import Path
 
 from navapp.anatomy import Anatomy
 from navapp.evaluation import published
-from navapp.paperbench import experiments, scenes
+from navapp.paperbench import experiments, scenes, stimulation
 from navapp.report.document import Report, Section, cell, machine, write_report
 
 
@@ -66,7 +66,7 @@ def run_paper_bench(
             _timed(timings, "2. precision", experiments.precision, work, anatomy, sizes, seed),
         ]
         stim = _timed(
-            timings, "3. stimulation", experiments.stimulation, work, anatomy, sizes, seed
+            timings, "3. stimulation", stimulation.stimulation, work, anatomy, sizes, seed
         )
         sections.append(stim.section)
         sections.append(
@@ -133,8 +133,8 @@ def readme_table(report: Report) -> str:
         counts = "/".join(str(b["count"]) for b in bins)
         return f"{cell(m)} (bins {counts})"
 
-    def acq_cell(est: str) -> str:
-        t = _get(acq, "navapp", est, "one_thread")
+    def acq_cell(est: str, key: str = "one_thread") -> str:
+        t = _get(acq, "navapp", est, key)
         return (
             "-"
             if not t
@@ -162,5 +162,7 @@ def readme_table(report: Report) -> str:
         f"| 4.94 | {stim_cell('joint')} | {stim_cell('paper')} |",
         f"| 4. time per frame set, one thread (s; mean ± SD (min-max)) | 0.59 ± 0.09 "
         f"(0.34-0.88) | {acq_cell('joint')} | {acq_cell('paper')} |",
+        f"| 4. the same, that thread's CPU time (s) | - | {acq_cell('joint', 'one_thread_cpu')} "
+        f"| {acq_cell('paper', 'one_thread_cpu')} |",
     ]
     return "\n".join(rows)

@@ -150,7 +150,7 @@ def grouped_bars(
         ax.set_xlabel(xlabel)
     ax.set_title(title)
     ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize=7, loc="best")
+    ax.legend(fontsize=7, loc="upper right")
     return png(fig) if own else None
 
 
