@@ -144,6 +144,7 @@ def registration_report(result: DigitizationResult, command: str = "") -> Report
                     result.scalp_points_head,
                     icp.distances_mm,
                     title="scalp points: distance to the registered scalp",
+                    inliers=icp.inliers,
                 ),
             )
         )

@@ -14,6 +14,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 from matplotlib.figure import Figure
+from matplotlib.patches import Rectangle
 from matplotlib.ticker import FuncFormatter
 
 PAPER_STYLE = {"color": "#c0392b", "linestyle": "--", "linewidth": 1.3}
@@ -288,10 +289,29 @@ def coverage_map(
     cb = fig.colorbar(sc, ax=ax, fraction=0.046, pad=0.04)
     cb.set_label("view RMS residual (px)")
     if grid is not None:
-        for i in range(1, grid[0]):
-            ax.axvline(i * w / grid[0], color="#bbbbbb", linewidth=0.5)
-        for j in range(1, grid[1]):
-            ax.axhline(j * h / grid[1], color="#bbbbbb", linewidth=0.5)
+        cw, ch = w / grid[0], h / grid[1]
+        hit = np.zeros((grid[1], grid[0]), bool)
+        i = np.clip((xy[:, 1] / ch).astype(int), 0, grid[1] - 1)
+        j = np.clip((xy[:, 0] / cw).astype(int), 0, grid[0] - 1)
+        hit[i, j] = True
+        for r, c in zip(*np.nonzero(~hit), strict=True):
+            ax.add_patch(
+                Rectangle(
+                    (c * cw, r * ch),
+                    cw,
+                    ch,
+                    color="#c0392b",
+                    alpha=0.12,
+                    linewidth=0,
+                    label="no corner" if not ax.patches else None,
+                )
+            )
+        for k in range(1, grid[0]):
+            ax.axvline(k * cw, color="#bbbbbb", linewidth=0.5)
+        for k in range(1, grid[1]):
+            ax.axhline(k * ch, color="#bbbbbb", linewidth=0.5)
+        if not hit.all():
+            ax.legend(loc="upper right", fontsize=7)
     ax.set_xlim(0, w)
     ax.set_ylim(h, 0)
     ax.set_aspect("equal")
@@ -301,11 +321,18 @@ def coverage_map(
     return png(fig)
 
 
-def scalp_distances(points_head: np.ndarray, distance_mm: np.ndarray, *, title: str) -> bytes:
+def scalp_distances(
+    points_head: np.ndarray,
+    distance_mm: np.ndarray,
+    *,
+    title: str,
+    inliers: np.ndarray | None = None,
+) -> bytes:
     """Digitized scalp points seen from above and from the left, coloured by their
-    distance to the registered scalp (mm)."""
+    distance to the registered scalp (mm); points the fit left out (``~inliers``) ringed."""
     p = 1000.0 * np.asarray(points_head, float).reshape(-1, 3)
     d = np.asarray(distance_mm, float)
+    out = np.zeros(len(p), bool) if inliers is None else ~np.asarray(inliers, bool)
     fig = Figure(layout="constrained", figsize=(11.0, 4.8))
     axes = fig.subplots(1, 2)
     vmax = max(float(np.percentile(d, 98)) if d.size else 1.0, 0.5)
@@ -315,6 +342,17 @@ def scalp_distances(points_head: np.ndarray, distance_mm: np.ndarray, *, title: 
     )
     for ax, (name, i, j, xl, yl) in zip(axes, views, strict=True):
         sc = ax.scatter(p[:, i], p[:, j], c=d, s=14, cmap="plasma", vmin=0, vmax=vmax)
+        if out.any():
+            ax.scatter(
+                p[out, i],
+                p[out, j],
+                s=60,
+                facecolors="none",
+                edgecolors="black",
+                linewidths=0.8,
+                label="left out of the fit",
+            )
+            ax.legend(loc="upper right", fontsize=7)
         ax.set_aspect("equal")
         ax.set_title(name)
         ax.set_xlabel(xl)
