@@ -23,9 +23,13 @@ PRESETS = ("paper", "static", "hard", "noextrinsics", "registration", "coilpivot
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
+    from navapp.progress import Bar
     from navapp.sim import simulate
 
-    simulate(Path(args.out), args.preset, args.frames, args.seed)
+    with Bar(args.frames, "simulate") as bar:
+        simulate(
+            Path(args.out), args.preset, args.frames, args.seed, on_frame=lambda _f: bar.update()
+        )
     print(f"wrote {args.frames} frames of preset {args.preset!r} to {args.out}")
     return 0
 
@@ -207,6 +211,10 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--workdir", help="where to render the recordings (default: a temp folder)")
     bt.add_argument("--json", help="also write the figures to this JSON file")
     bt.set_defaults(func=_cmd_bench)
+    from navapp.cli_reports import add_bench_paper_parser, add_qa_parser
+
+    add_bench_paper_parser(bsub)
+    add_qa_parser(sub)
 
     d = sub.add_parser("demo", help="run the whole system on the simulated rig (no camera)")
     _add_serve_options(d)
