@@ -6,8 +6,8 @@ poses together. The work is split so that a live app can feed its own
 detections instead of a recording:
 
 1. ``collect_detections`` (a recording) or ``detect_frame_set`` (a live frame
-   set): full-frame detection, each tag's corners then taken as the tracker
-   takes them (edge-refined where the edges show a shift); over a recording, frames spread over
+   set): full-frame detection, each tag's corners then taken from its
+   edge-refined pose; over a recording, frames spread over
    it, in threads (OpenCV and the AprilTag library release the GIL).
 2. ``solve_extrinsics``, on the solver of ``calibration.bundle``: per frame and camera,
    each body's pose in that camera (IPPE of its largest tags, then Levenberg-Marquardt on
@@ -48,7 +48,7 @@ from navapp.config import CameraModel, Rig, TagSpec
 from navapp.geometry import pose_sigma_mm_deg, rotation_angle_rad
 from navapp.recording import FrameError, FrameInfo, Recording
 from navapp.tracking.detect import TagDetection, TagDetector, make_detector
-from navapp.tracking.refine import refine_view
+from navapp.tracking.refine import refine_tag, refined_view
 from navapp.tracking.tag_pose import estimate_tag_pose
 from navapp.workers import shared_pool
 
@@ -117,20 +117,22 @@ def detect_refined(
     tags: Mapping[int, TagSpec],
     refine: bool = True,
 ) -> tuple[TagDetection, ...]:
-    """Full-frame detections, each tag's corners taken as the tracker takes them.
+    """Full-frame detections, each tag's corners taken from its edge-refined pose.
 
-    The tracker replaces a tag's corners by those of its edge-refined pose where the
-    edges show a shift (clipped whites, ink bleed: ``tracking.refine.refine_view``);
-    calibrating on corners the tracker would not use would leave their bias in the
-    camera poses. A tag whose refinement fails or finds no shift keeps the detector's.
+    Unlike the tracker (which keeps the detector's corners unless the edges show a
+    shift), calibration always takes the edge fit: the layout and camera-check tests
+    were measured on it, and with the shift-gated corners a learned layout came out
+    2 mm off on one tag (tests/test_layout.py); which corners calibration should take
+    is open (issue 14).
     """
     out = []
     for d in detector.detect(gray):
         t = tags.get(d.tag_id)
         if refine and t is not None:
             v = estimate_tag_pose(cam.name, d.tag_id, d.corners_px, t.size_m, cam.K, cam.dist)
-            if v is not None:
-                corners = refine_view(gray, v, t.size_m, cam.K, cam.dist).corners_px
+            r = None if v is None else refine_tag(gray, v, t.size_m, cam.K, cam.dist)
+            if r is not None:
+                corners = refined_view(v, r, t.size_m, cam.K, cam.dist).corners_px
                 d = TagDetection(d.tag_id, corners, d.hamming, d.decision_margin)
         out.append(d)
     return tuple(out)
