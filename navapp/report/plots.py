@@ -15,7 +15,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
-from matplotlib.ticker import FuncFormatter
+from matplotlib.ticker import FuncFormatter, LogLocator
 
 PAPER_STYLE = {"color": "#c0392b", "linestyle": "--", "linewidth": 1.3}
 COLOURS = ("#2e86c1", "#e67e22", "#27ae60", "#8e44ad", "#7f8c8d")
@@ -28,10 +28,12 @@ def png(fig: Figure, dpi: int = 110) -> bytes:
 
 
 def _log_axis(ax) -> None:
-    """A log y axis labelled in plain numbers (0.05, not 5x10^-2)."""
+    """A log y axis labelled in plain numbers (0.05, not 5x10^-2): the decades, and 2 and 5
+    between them in smaller type (every minor tick labelled would overlap)."""
     ax.set_yscale("log")
     plain = FuncFormatter(lambda v, _pos: f"{v:g}")
     ax.yaxis.set_major_formatter(plain)
+    ax.yaxis.set_minor_locator(LogLocator(base=10.0, subs=(2.0, 5.0)))
     ax.yaxis.set_minor_formatter(plain)
     ax.tick_params(axis="y", which="minor", labelsize=7)
 
@@ -262,7 +264,7 @@ def timing(
         v = np.array([stages_ms[lab][st] for lab in labels])
         bx.bar(labels, v, bottom=bottom, label=st, color=COLOURS[k % len(COLOURS)])
         bottom += v
-    bx.set_ylabel("mean time per frame set (ms, one thread)")
+    bx.set_ylabel("mean time per frame set (ms, one thread, on CPU)")
     bx.set_title("per stage")
     bx.legend(fontsize=7)
     bx.grid(axis="y", alpha=0.3)
