@@ -119,7 +119,7 @@ def test_calibrate_intrinsics_report(tmp_path, shared_data, capsys):
     refs = json.loads((chess / "published_references.json").read_text())
     left = [str(chess / name) for name in refs["images"]["left"]]
     out = tmp_path / "report"
-    args = ["--board", "chessboard", "--cols", "9", "--rows", "6", "--square-m", "0.025"]
+    args = ["--board", "chessboard", "--cols", "9", "--rows", "6", "--square-mm", "25"]
     rc = main(["calibrate", "intrinsics", *left, *args, "--report", str(out)])
     assert rc == 0, capsys.readouterr().err
     d = json.loads((out / "report.json").read_text())
