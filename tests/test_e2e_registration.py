@@ -65,8 +65,9 @@ def rec(tmp_path_factory, scene):
 
 @pytest.fixture(scope="module")
 def registered(rec, tmp_path_factory):
-    out = tmp_path_factory.mktemp("reg") / "registration.json"
-    assert main(["register", str(rec), "--out", str(out)]) == 0
+    base = tmp_path_factory.mktemp("reg")
+    out = base / "registration.json"
+    assert main(["register", str(rec), "--out", str(out), "--report", str(base / "report")]) == 0
     return out
 
 
@@ -195,6 +196,18 @@ def test_register_then_track_against_truth(rec, registered, tracked, anatomy):
     # 24 scalp points from a fast half-size sweep leave ~0.6 mm at the cortex (the
     # benchmark's full session: 0.1 mm); the template unregistered is off by > 4 mm.
     assert np.median(errs) < 2.0 and np.median(unregistered) > 4.0, (errs, unregistered)
+
+
+@pytest.mark.slow  # rendered recording
+def test_register_writes_its_report(registered):
+    report = registered.parent / "report"
+    d = json.loads((report / "report.json").read_text())
+    reg = json.loads(registered.read_text())
+    assert d["kind"] == "navapp-registration-report/1"
+    assert d["sections"]["scalp"]["points"] == reg["n_scalp_points"]
+    assert d["sections"]["fiducials"]["fre_mm"] == pytest.approx(reg["fre_mm"])
+    for name in ("scalp_points.png", "fiducial_errors.png", "report.html"):
+        assert (report / name).is_file(), name
 
 
 @pytest.mark.slow  # rendered recording
