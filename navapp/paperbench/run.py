@@ -143,26 +143,25 @@ def readme_table(report: Report) -> str:
 
     own = "own pose"
     rows = [
-        "| experiment (metric) | paper | navapp joint | navapp --fusion paper |",
-        "|---|---|---|---|",
-        f"| 1. reprojection, eq. 6 with each tag's own pose (px, cam0/1/2) | 0.063 / 0.064 / "
-        f"0.069 | {means(rep, own)} | (same) |",
-        f"| 1. reprojection, eq. 6 with the fused body pose (px, cam0/1/2) | - | "
-        f"{means(rep, 'joint')} | {means(rep, 'paper')} |",
-        f"| 2. distance SD over still positions (mm) | 0.07-0.09 | {rng('joint', 'distance_sd_mm')}"
-        f" | {rng('paper', 'distance_sd_mm')} |",
-        f"| 2. rotation SD (deg) | 0.04-0.06 | {rng('joint', 'rotation_sd_deg')} | "
-        f"{rng('paper', 'rotation_sd_deg')} |",
-        f"| 2. distance / rotation abs. error, max (mm / deg) | < 0.5 / < 0.3 | "
-        f"{cell(_get(pre, 'overall', 'joint', 'distance_abs_error_max_mm'))} / "
-        f"{cell(_get(pre, 'overall', 'joint', 'rotation_abs_error_max_deg'))} | "
-        f"{cell(_get(pre, 'overall', 'paper', 'distance_abs_error_max_mm'))} / "
-        f"{cell(_get(pre, 'overall', 'paper', 'rotation_abs_error_max_deg'))} |",
-        f"| 3. stimulation-point error, mean over 15 targets (mm; targets < 4 / 4-6 / > 6 mm) "
-        f"| 4.94 | {stim_cell('joint')} | {stim_cell('paper')} |",
+        "| experiment (metric) | paper | navapp, own tag pose | navapp joint "
+        "| navapp --fusion paper |",
+        "|---|---|---|---|---|",
+        f"| 1. reprojection, eq. 6 (px, cam0 / cam1 / cam2) | 0.063 / 0.064 / 0.069 "
+        f"| {means(rep, own)} | {means(rep, 'joint')} | {means(rep, 'paper')} |",
+        f"| 2. distance SD over the still positions (mm) | 0.07-0.09 "
+        f"| {rng(own, 'distance_sd_mm')} | {rng('joint', 'distance_sd_mm')} "
+        f"| {rng('paper', 'distance_sd_mm')} |",
+        f"| 2. rotation SD (deg) | 0.04-0.06 | {rng(own, 'rotation_sd_deg')} "
+        f"| {rng('joint', 'rotation_sd_deg')} | {rng('paper', 'rotation_sd_deg')} |",
+        "| 2. distance / rotation abs. error, max (mm / deg) | < 0.5 / < 0.3 "
+        + "".join(f"| {cell(_get(pre, 'overall', e, 'distance_abs_error_max_mm'))} / "
+                  f"{cell(_get(pre, 'overall', e, 'rotation_abs_error_max_deg'))} "
+                  for e in (own, "joint", "paper")) + "|",
+        f"| 3. stimulation-point error, mean of 15 targets (mm; targets < 4 / 4-6 / > 6 mm) "
+        f"| 4.94 | - | {stim_cell('joint')} | {stim_cell('paper')} |",
         f"| 4. time per frame set, one thread (s; mean ± SD (min-max)) | 0.59 ± 0.09 "
-        f"(0.34-0.88) | {acq_cell('joint')} | {acq_cell('paper')} |",
-        f"| 4. the same, that thread's CPU time (s) | - | {acq_cell('joint', 'one_thread_cpu')} "
-        f"| {acq_cell('paper', 'one_thread_cpu')} |",
-    ]
+        f"(0.34-0.88) | - | {acq_cell('joint')} | {acq_cell('paper')} |",
+        f"| 4. the same, that thread's CPU time (s) | - | - "
+        f"| {acq_cell('joint', 'one_thread_cpu')} | {acq_cell('paper', 'one_thread_cpu')} |",
+    ]  # fmt: skip
     return "\n".join(rows)
