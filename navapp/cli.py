@@ -17,6 +17,7 @@ import tempfile
 from pathlib import Path
 
 from navapp import atomicio
+from navapp.cli_options import add_detector_option
 from navapp.errors import UserError
 
 PRESETS = ("paper", "static", "hard", "noextrinsics", "registration", "coilpivot", "coilhandle")
@@ -177,12 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="joint: all corners of all views in one robust fit; paper: per-view poses, "
         "inverse-variance weighted",
     )
-    t.add_argument(
-        "--detector",
-        choices=("apriltag", "opencv"),
-        default="apriltag",
-        help="AprilTag 3 (the accurate default) or OpenCV's aruco",
-    )
+    add_detector_option(t)
     t.add_argument(
         "--filter",
         choices=("still", "none"),

@@ -25,6 +25,7 @@ from navapp.anatomy.digitize import (
     poses_from_results,
     register_digitization,
 )
+from navapp.cli_options import add_detector_option
 from navapp.config import RigError
 from navapp.jsonio import read_json
 from navapp.navigation import RegistrationFileError
@@ -128,12 +129,7 @@ def add_register_parser(sub: argparse._SubParsersAction) -> None:
     r.add_argument(
         "--tip-from", help="take tip_pointer from an earlier registration file (no pivot)"
     )
-    r.add_argument(
-        "--detector",
-        choices=("apriltag", "opencv"),
-        default="apriltag",
-        help="AprilTag 3 (the accurate default) or OpenCV's aruco",
-    )
+    add_detector_option(r)
     r.add_argument(
         "--report",
         metavar="DIR",

@@ -11,6 +11,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from navapp.cli_options import DETECTOR_KW
+
 OUT_HELP = "folder for report.html, report.json and the PNGs (made if missing)"
 
 
@@ -71,8 +73,7 @@ QA_OPTIONS = (
     (("--out",), {"required": True, "help": OUT_HELP}),
     (("--fusion",), {"choices": ("joint", "paper"), "default": "joint",
                      "help": "as navapp track"}),
-    (("--detector",), {"choices": ("apriltag", "opencv"), "default": "apriltag",
-                       "help": "as navapp track"}),
+    (("--detector",), DETECTOR_KW),
     (("--registration",), {"help": 'JSON file {"T_head_mri": 4x4} for the timed stimulation '
                                    "point (default: identity, the template)"}),
 )  # fmt: skip

@@ -64,6 +64,7 @@ SHELL = (
     "navapp.netaddr",
     "navapp.cli",
     "navapp.cli_calibrate",
+    "navapp.cli_options",
     "navapp.cli_register",
     "navapp.cli_reports",
     "navapp.demo",
