@@ -133,7 +133,9 @@ class Tracker:
 
         Tracked bodies are searched in windows around their predicted tags. While a
         body is lost, full frames are searched too: in every camera for the first
-        ``PATIENT_SEARCH_AFTER_FRAMES`` frames, then in one camera per frame.
+        ``PATIENT_SEARCH_AFTER_FRAMES`` frames, then in one camera per frame. A camera
+        with no window predicted (the first frame, or no tracked body in its view)
+        searches its full frame: windows around nothing would find nothing.
         """
         lost = [b for b in self.rig.bodies if b not in self.last]
         recently_lost = any(self.lost_frames[b] < PATIENT_SEARCH_AFTER_FRAMES for b in lost)
@@ -144,7 +146,7 @@ class Tracker:
             if not self.use_roi or (lost and (recently_lost or name == turn)):
                 plan[name] = None
             else:
-                plan[name] = predict_rois(cam, self.rig, self.last)
+                plan[name] = predict_rois(cam, self.rig, self.last) or None
         return plan
 
     def process_camera(
