@@ -56,6 +56,8 @@ class RunFigures:
     rot_err_deg: list[float] = field(default_factory=list)
     p20_err_mm: list[float] = field(default_factory=list)
     coil_pos_head_mm: list[list[float]] = field(default_factory=list)
+    # the output's own 1-sigma of the coil-in-head position, beside each translation error
+    sigma_mm: list[float] = field(default_factory=list)
     coverage: dict[str, float] = field(default_factory=dict)
     frame_ms: list[float] = field(default_factory=list)
     extra: dict = field(default_factory=dict)
@@ -74,6 +76,17 @@ class RunFigures:
         p = np.asarray(self.coil_pos_head_mm)
         sd = p.std(axis=0, ddof=1)
         return float(sd.max()), float(np.sqrt(np.sum(sd**2)))
+
+    def overconfident(self) -> dict:
+        """Poses whose error the output's own sigma does not cover: beyond 3 sigma, and the
+        dangerous kind, more than 5 mm wrong while claiming under 1 mm (issue 14)."""
+        err, sig = np.asarray(self.trans_err_mm), np.asarray(self.sigma_mm)
+        if len(sig) != len(err):  # a pose written without its sigma
+            return {"beyond_3_sigma": None, "over_5mm_at_sigma_under_1mm": None}
+        return {
+            "beyond_3_sigma": int(np.sum(err > 3 * sig)),
+            "over_5mm_at_sigma_under_1mm": int(np.sum((err > 5) & (sig < 1))),
+        }
 
     def to_json(self) -> dict:
         t, r, p = (
@@ -95,6 +108,7 @@ class RunFigures:
                 zip(("max_axis_std", "std_3d"), self.precision_mm(), strict=True)
             ),
             "coverage_pct": self.coverage,
+            "overconfident": self.overconfident(),
             "frame_set_ms": {"median": ms[0], "p95": ms[1]},
             **self.extra,
         }
@@ -121,19 +135,21 @@ class BenchReport:
         head = (
             "| preset | detector | fusion | coil-in-head trans mm (med/p95) | rot deg (med/p95) "
             "| +20 mm point mm (med/p95) | precision mm (axis/3D) | coverage % (head/coil) "
-            "| ms per frame set (med/p95) |"
+            "| errors > 3 sigma (> 5 mm at sigma < 1 mm) | ms per frame set (med/p95) |"
         )
-        rows = [head, "|" + "---|" * 9]
+        rows = [head, "|" + "---|" * 10]
         for r in self.runs:
             j = r.to_json()
             f = _med_p95_formatter(j)
             prec = r.precision_mm()
             prec_s = f"{prec[0]:.4f} / {prec[1]:.4f}" if r.preset == "static" else "-"
             cov = " / ".join(f"{r.coverage.get(b, float('nan')):.1f}" for b in ("head", "coil"))
+            o = j["overconfident"]
+            over = f"{o['beyond_3_sigma']} of {j['evaluated']} ({o['over_5mm_at_sigma_under_1mm']})"
             rows.append(
                 f"| {r.preset} | {r.detector} | {r.fusion} | {f('coil_in_head_translation_mm')} "
                 f"| {f('coil_in_head_rotation_deg')} | {f('point_20mm_along_coil_z_mm')} "
-                f"| {prec_s} | {cov} | {f('frame_set_ms', 1)} |"
+                f"| {prec_s} | {cov} | {over} | {f('frame_set_ms', 1)} |"
             )
         return "\n".join(rows) + f"\n\nmachine: {self.machine}"
 
@@ -167,6 +183,9 @@ def evaluate(rec: Path, poses_jsonl: Path, figures: RunFigures, rig) -> None:
         p_true = transform_points(T_true, POINT_ALONG_COIL_Z_M)
         figures.p20_err_mm.append(1000 * float(np.linalg.norm(p_est - p_true)))
         figures.coil_pos_head_mm.append((1000 * T_est[:3, 3]).tolist())
+        sigma = est.get("T_head_coil_sigma")
+        if sigma is not None:
+            figures.sigma_mm.append(float(sigma["translation_mm"]))
     figures.coverage = {
         b: 100.0 * tracked_when_visible[b] / visible[b] if visible[b] else float("nan")
         for b in rig.bodies
