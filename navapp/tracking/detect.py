@@ -27,6 +27,9 @@ import numpy as np
 
 APRILTAG_TO_OPENCV = [1, 0, 3, 2]
 ARUCO_EDGE_OFFSET_PX = 0.5
+# In a window around a predicted tag an exact decode needs only this decision margin
+# (else 10): on `hard`, coil tags blurred by a quick move decode exactly at margins of 5.
+EXPECTED_MIN_MARGIN = 4.0
 
 
 @dataclass(frozen=True)
@@ -41,7 +44,12 @@ class TagDetection:
 
 @dataclass(frozen=True)
 class Roi:
-    """A window of an image, [x0, x1) x [y0, y1) in pixels; ``fine``: search undecimated."""
+    """A window of an image, [x0, x1) x [y0, y1) in pixels; ``fine``: search undecimated.
+
+    Windows are predicted from a tracked pose, so a tag found in one is where it was
+    expected: an exact decode (no corrected bit) is accepted there at a lower decision
+    margin (``EXPECTED_MIN_MARGIN``), which a blurred or dim tag needs.
+    """
 
     x0: int
     y0: int
@@ -141,8 +149,11 @@ class TagDetector:
         self.allowed_ids = None if allowed_ids is None else frozenset(int(i) for i in allowed_ids)
         self.max_hamming = max_hamming
 
-    def _detect_full(self, gray: np.ndarray, fine: bool) -> list[TagDetection]:
-        """All tags in ``gray``; ``fine``: no decimation (small tags in a window)."""
+    def _detect_full(
+        self, gray: np.ndarray, fine: bool, expected: bool = False
+    ) -> list[TagDetection]:
+        """All tags in ``gray``; ``fine``: no decimation (small tags in a window);
+        ``expected``: a window around predicted tags (see ``Roi``)."""
         raise NotImplementedError
 
     def detect(self, gray: np.ndarray, rois: list[Roi] | None = None) -> list[TagDetection]:
@@ -157,7 +168,7 @@ class TagDetector:
             for r in merge_rois(x for x in (r.clip(w, h) for r in rois) if x is not None):
                 crop = np.ascontiguousarray(gray[r.y0 : r.y1, r.x0 : r.x1])
                 offset = np.array([r.x0, r.y0], dtype=float)
-                for d in self._detect_full(crop, fine=r.fine):
+                for d in self._detect_full(crop, fine=r.fine, expected=True):
                     found.append(
                         TagDetection(d.tag_id, d.corners_px + offset, d.hamming, d.decision_margin)
                     )
@@ -224,7 +235,9 @@ class AprilTagDetector(TagDetector):
             for d in decimations
         }
 
-    def _detect_full(self, gray: np.ndarray, fine: bool) -> list[TagDetection]:
+    def _detect_full(
+        self, gray: np.ndarray, fine: bool, expected: bool = False
+    ) -> list[TagDetection]:
         if fine:
             dec = 1
         elif self.quad_decimate is not None:
@@ -237,6 +250,8 @@ class AprilTagDetector(TagDetector):
             # A corrected bit must be backed by a clear decode; an exact one may be faint
             # (a dark, noisy webcam image gives margins of 15 to 20 on real tags).
             need = self.min_decision_margin * (1 + 2 * int(r.hamming))
+            if expected and r.hamming == 0:
+                need = min(need, EXPECTED_MIN_MARGIN)
             if r.decision_margin < need:
                 continue
             corners = np.asarray(r.corners, dtype=float)[APRILTAG_TO_OPENCV] - 0.5
@@ -290,7 +305,9 @@ class ArucoDetector(TagDetector):
         key = ("aruco", params.errorCorrectionRate)
         self._det = _PerThread.shared(key, lambda: cv2.aruco.ArucoDetector(dictionary, params))
 
-    def _detect_full(self, gray: np.ndarray, fine: bool) -> list[TagDetection]:
+    def _detect_full(
+        self, gray: np.ndarray, fine: bool, expected: bool = False
+    ) -> list[TagDetection]:
         corners, ids, _ = self._det.get().detectMarkers(gray)
         if ids is None:
             return []

@@ -27,6 +27,13 @@ FACING_LIMIT_DEG = 85.0  # tags seen more edge-on than this are not searched for
 ROI_MARGIN_FRAC = 0.6  # window margin around a predicted tag, as a fraction of its size
 ROI_MARGIN_MIN_PX = 24
 FINE_SEARCH_BELOW_PX = 60  # windows around tags smaller than this are searched undecimated
+# A body lost for up to this many frames is also searched for, undecimated, in windows
+# around where it was last seen, widened every frame it stays lost. A full frame is
+# searched decimated (9 ms at 1080p), which misses a tag blurred by a quick move of the
+# coil or darkened by dim light that the undecimated search still reads (on `hard`, 16
+# of the 17 coil frames lost to moderate blur, 3-6 px, were read so).
+COAST_FRAMES = 15
+COAST_GROWTH_PER_FRAME = 0.5  # extra window margin, in tag sizes, per frame lost
 # A body lost for longer than this is searched for in one camera per frame, in turn,
 # rather than in every camera every frame (a pointer put down must not cost 30 ms a frame).
 PATIENT_SEARCH_AFTER_FRAMES = 30
@@ -36,6 +43,15 @@ REFINE_MAX_VIEWS = 3
 # A pose this uncertain (1-sigma, mm) is not output: a tag seen as a blurred sliver can
 # yield a pose metres off, and a clinician must see "not tracked" rather than that.
 MAX_SIGMA_MM = 10.0
+
+
+@dataclass(frozen=True)
+class SearchPlan:
+    """Where one camera looks in one frame: ``rois`` None for the full frame, else those
+    windows; ``coast``: undecimated windows around recently lost bodies, searched too."""
+
+    rois: tuple[Roi, ...] | None
+    coast: tuple[Roi, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -66,8 +82,15 @@ class FrameResult:
         return None if p is None else p.T_world_body
 
 
-def predict_rois(cam: CameraModel, rig: Rig, last: dict[str, np.ndarray]) -> list[Roi]:
-    """Windows around every tag of each tracked body that should face this camera."""
+def predict_rois(
+    cam: CameraModel,
+    rig: Rig,
+    last: dict[str, np.ndarray],
+    margin_frac: float = ROI_MARGIN_FRAC,
+    fine_always: bool = False,
+) -> list[Roi]:
+    """Windows around every tag of each tracked body that should face this camera;
+    ``margin_frac`` of the tag's size around it; ``fine_always``: search undecimated."""
     T_cam_world = inv_T(cam.T_world_cam)
     rois = []
     for name, T_world_body in last.items():
@@ -84,8 +107,8 @@ def predict_rois(cam: CameraModel, rig: Rig, last: dict[str, np.ndarray]) -> lis
             if hi[0] < 0 or hi[1] < 0 or lo[0] >= cam.width or lo[1] >= cam.height:
                 continue
             size = float(np.max(hi - lo))
-            m = max(ROI_MARGIN_MIN_PX, ROI_MARGIN_FRAC * size)
-            fine = size < FINE_SEARCH_BELOW_PX
+            m = max(ROI_MARGIN_MIN_PX, margin_frac * size)
+            fine = fine_always or size < FINE_SEARCH_BELOW_PX
             box = (int(lo[0] - m), int(lo[1] - m), int(hi[0] + m) + 1, int(hi[1] + m) + 1)
             rois.append(Roi(*box, fine=fine))
     return rois
@@ -119,6 +142,7 @@ class Tracker:
         self.use_roi = use_roi
         self.executor = executor
         self.last: dict[str, np.ndarray] = {}
+        self.last_seen: dict[str, np.ndarray] = {}  # a lost body's last pose, while coasting
         self.lost_frames: dict[str, int] = dict.fromkeys(rig.bodies, 10**9)
         self.refine = refine
         self._refine_bodies: set[str] = set(rig.bodies)
@@ -126,38 +150,61 @@ class Tracker:
 
     def reset(self) -> None:
         self.last = {}
+        self.last_seen = {}
         self.lost_frames = dict.fromkeys(self.rig.bodies, 10**9)
 
-    def _search_plan(self) -> dict[str, list[Roi] | None]:
-        """Per camera: windows to search, or None for the full frame.
+    def _search_plan(self) -> dict[str, SearchPlan]:
+        """Per camera: the full frame or windows to search, and coasting windows.
 
         Tracked bodies are searched in windows around their predicted tags. While a
         body is lost, full frames are searched too: in every camera for the first
         ``PATIENT_SEARCH_AFTER_FRAMES`` frames, then in one camera per frame. A camera
         with no window predicted (the first frame, or no tracked body in its view)
-        searches its full frame: windows around nothing would find nothing.
+        searches its full frame: windows around nothing would find nothing. A body
+        lost for at most ``COAST_FRAMES`` is searched undecimated around its last pose too.
         """
         lost = [b for b in self.rig.bodies if b not in self.last]
         recently_lost = any(self.lost_frames[b] < PATIENT_SEARCH_AFTER_FRAMES for b in lost)
         names = list(self.cameras)
         turn = names[self._frames_seen % len(names)]
-        plan: dict[str, list[Roi] | None] = {}
+        coasting = {
+            b: T
+            for b, T in self.last_seen.items()
+            if b in lost and self.lost_frames[b] <= COAST_FRAMES
+        }
+        plan: dict[str, SearchPlan] = {}
         for name, cam in self.cameras.items():
+            coast: list[Roi] = []
+            for b, T in coasting.items():
+                grow = ROI_MARGIN_FRAC + COAST_GROWTH_PER_FRAME * self.lost_frames[b]
+                coast += predict_rois(cam, self.rig, {b: T}, grow, fine_always=True)
             if not self.use_roi or (lost and (recently_lost or name == turn)):
-                plan[name] = None
+                plan[name] = SearchPlan(None, tuple(coast))
             else:
-                plan[name] = predict_rois(cam, self.rig, self.last) or None
+                rois = predict_rois(cam, self.rig, self.last) or None
+                plan[name] = SearchPlan(None if rois is None else tuple(rois), tuple(coast))
         return plan
 
     def process_camera(
-        self, camera: str, image: np.ndarray | None, rois: list[Roi] | None, error: str | None
+        self,
+        camera: str,
+        image: np.ndarray | None,
+        plan: SearchPlan,
+        error: str | None,
     ) -> CameraResult:
         """Detect and estimate tag poses in one image; safe to run in a worker thread."""
+        rois = None if plan.rois is None else list(plan.rois)
         if image is None:
             return CameraResult(camera, (), (), "none", error)
         cam = self.cameras[camera]
         t0 = time.perf_counter()
         dets = self.detector.detect(image, rois)
+        if plan.coast:
+            found = {d.tag_id for d in dets}
+            extra = self.detector.detect(image, list(plan.coast))
+            dets = sorted(
+                [*dets, *(d for d in extra if d.tag_id not in found)], key=lambda d: d.tag_id
+            )
         t1 = time.perf_counter()
         views = []
         for d in dets:
@@ -210,6 +257,7 @@ class Tracker:
             if pose is not None and not pose.sigma_translation_mm <= MAX_SIGMA_MM:
                 bodies[name] = None  # seen, but too poorly to navigate by (blur, a sliver)
         self.last = {n: p.T_world_body for n, p in bodies.items() if p is not None}
+        self.last_seen.update(self.last)
         for n, p in bodies.items():
             self.lost_frames[n] = 0 if p is not None else self.lost_frames[n] + 1
         self._refine_bodies = {
