@@ -485,6 +485,59 @@ def target_from_coordinates(
     )
 
 
+MAX_LINE_TO_SCALP_M = 0.05  # a pose farther along its axis from the scalp is a mistake
+
+
+def target_from_axis(
+    anatomy: Anatomy,
+    origin_mri: np.ndarray,
+    axis_mri: np.ndarray,
+    handle_mri: np.ndarray,
+    name: str = "target",
+    *,
+    source: str = "import",
+) -> Target:
+    """A target from a line and a handle, as other navigators store one (a coil pose, or
+    a trajectory through a target point), MRI frame, metres.
+
+    The line through ``origin_mri`` along ``axis_mri`` (into the head) enters the scalp at
+    the entry point (found backwards when the origin is inside the scalp, forwards when it
+    is a coil above it); the target point is the line's first cortex crossing after the
+    entry, so a target made by ``target_from_cortex_point`` comes back as it was (unless its
+    line crosses the cortex earlier, deep in a sulcus). The handle is made orthogonal to
+    the axis. ``AnatomyError`` when the line misses the scalp or the cortex, or the origin
+    lies more than ``MAX_LINE_TO_SCALP_M`` from the scalp along it.
+    """
+    o = np.asarray(origin_mri, dtype=float).reshape(3)
+    z = _unit(axis_mri)
+    h = np.asarray(handle_mri, dtype=float) - np.dot(handle_mri, z) * z
+    if np.linalg.norm(h) < 1e-6:
+        raise AnatomyError("the handle is parallel to the coil axis")
+    scalp = anatomy.scalp_index
+    q = o - _SCALP_PROBE_M * z  # 1 mm back, so an origin on the scalp is found either way
+    back = scalp.cast_one(q, -z)
+    if back is not None and float(scalp.face_normals[back[1]] @ z) < 0.0:
+        s = -back[0]  # the backward ray leaves the head: the probe is inside the scalp
+    else:
+        fwd = scalp.cast_one(q, z)
+        if fwd is None:
+            raise AnatomyError("its axis misses the scalp (wrong space or units?)")
+        s = fwd[0]
+    s -= _SCALP_PROBE_M  # along the axis from the origin
+    if abs(s) > MAX_LINE_TO_SCALP_M:
+        raise AnatomyError(
+            f"{abs(s) * 1e3:.0f} mm from the scalp along its axis, at most "
+            f"{MAX_LINE_TO_SCALP_M * 1e3:.0f} mm is accepted (wrong space or units?)"
+        )
+    entry = o + s * z
+    hit = anatomy.cortex_index.cast_one(entry, z)
+    if hit is None:
+        raise AnatomyError("its axis misses the cortex")
+    t, face, bary = hit
+    normal = anatomy.cortex_index.smooth_normals(np.array([face]), bary[None, :])[0]
+    return Target(name, entry + t * z, entry, z, _unit(h), _unit(normal), source)
+
+
 def coil_pose_for_target(
     target: Target, T_head_mri: np.ndarray | None = None, gap_m: float = 0.0
 ) -> np.ndarray:

@@ -2,6 +2,12 @@
 
 The columns follow Brainsight and Localite exports: time, target, position, orientation,
 distance to target, angular errors, with the unit in every column name (``_mm``, ``_deg``).
+Every file states its space: a ``mri_space`` column in the CSVs (``MNI305`` for the
+template brain, ``subject`` for a patient's MRI; a column, not a comment line, so pandas
+and spreadsheets read the files as they are) and ``frames`` in the JSON. Coil poses are
+also whole 4x4 matrices, ``T_head_coil_RC`` and ``T_mri_coil_RC`` (row R, column C;
+translation in mm, navapp's coil axes), the MRI one from ``spaces.rigid_mri_pose``.
+Columns are only ever appended, so readers of older files keep working.
 Text cells never start a spreadsheet formula (``csv_text_cell``).
 """
 
@@ -17,9 +23,11 @@ import numpy as np
 
 from navapp import atomicio
 from navapp.geometry import quat_wxyz_from_R, transform_points
+from navapp.session.pulse_fields import MEP_FIELDS, pulse_extras, pulse_T_mri_coil
 from navapp.session.records import SessionError, iso_time
+from navapp.session.spaces import COIL_AXES_TEXT, FRAME_TEXT, TEMPLATE_SPACE
 from navapp.session.state import SessionState
-from navapp.targeting import OnTargetThresholds, Target
+from navapp.targeting import OnTargetThresholds, Target, coil_pose_for_target
 
 
 def _xyz(prefix: str, v: np.ndarray | None, scale: float = 1e3, unit: str = "mm") -> dict:
@@ -29,6 +37,25 @@ def _xyz(prefix: str, v: np.ndarray | None, scale: float = 1e3, unit: str = "mm"
         return dict.fromkeys(names)
     digits = 4 if unit else 7
     return {n: round(float(x) * scale, digits) for n, x in zip(names, v, strict=True)}
+
+
+def matrix_cells(prefix: str, T_m: np.ndarray | None) -> dict:
+    """The 16 cells ``prefix_RC`` of a pose (row R, column C): the translation in mm to
+    0.1 um, the rotation to 1e-7."""
+    names = [f"{prefix}_{r}{c}" for r in range(4) for c in range(4)]
+    if T_m is None:
+        return dict.fromkeys(names)
+    M = np.asarray(T_m, float)
+    return {
+        f"{prefix}_{r}{c}": round(float(M[r, c]) * 1e3, 4) if c == 3 and r < 3
+        else round(float(M[r, c]), 7)
+        for r in range(4)
+        for c in range(4)
+    }  # fmt: skip
+
+
+def _matrix_columns(prefix: str) -> list[str]:
+    return [f"{prefix}_{r}{c}" for r in range(4) for c in range(4)]
 
 
 TARGET_VECTORS = ("point_mri", "entry_mri", "axis_mri", "handle_mri", "normal_mri")
@@ -56,8 +83,11 @@ def _threshold_cells(th: OnTargetThresholds | None) -> dict:
     return {c: j[f] if i is None else j[f][i] for c, (f, i) in THRESHOLD_COLUMNS.items()}
 
 
-def target_rows(targets: dict[str, Target], active_id: str | None) -> list[dict]:
-    """One row per target, MRI frame: points in mm, directions as unit vectors."""
+def target_rows(
+    targets: dict[str, Target], active_id: str | None, mri_space: str = TEMPLATE_SPACE
+) -> list[dict]:
+    """One row per target, MRI frame: points in mm, directions as unit vectors, and the
+    coil on target (centre at the entry point) as ``T_mri_coil_RC``."""
     rows = []
     for tid, t in targets.items():
         row: dict[str, Any] = {"id": tid, "name": t.name, "active": tid == active_id}
@@ -66,14 +96,17 @@ def target_rows(targets: dict[str, Target], active_id: str | None) -> list[dict]
             row |= _xyz(k, getattr(t, k), 1e3 if is_point else 1.0, "mm" if is_point else "")
         row["source"] = t.source
         row |= _threshold_cells(t.thresholds)
+        row["mri_space"] = mri_space
+        row |= matrix_cells("T_mri_coil", coil_pose_for_target(t))
         rows.append(row)
     return rows
 
 
-def pulse_rows(state: SessionState) -> list[dict]:
+def pulse_rows(state: SessionState, mri_space: str = TEMPLATE_SPACE) -> list[dict]:
     """One row per pulse, Brainsight/Localite-like: time, target, coil position (head
     frame, mm) and orientation (quaternion w,x,y,z), stimulation point, distance to target
-    and angular errors (deg)."""
+    and angular errors (deg); then the coil pose as 4x4 matrices in the head and MRI
+    frames, the MRI space, what fired the pulse and its MEP (empty where none)."""
     t0 = state.created_s
     rows = []
     for i, p in enumerate(state.pulses, 1):
@@ -108,7 +141,10 @@ def pulse_rows(state: SessionState) -> list[dict]:
             "on_target": ev.on_target,
             "axis_hit": None if ev.stim is None else ev.stim.hit,
             "sigma_mm": None if ev.uncertainty is None else round(ev.uncertainty.sigma_mm, 3),
+            "mri_space": mri_space,
         }
+        row |= matrix_cells("T_head_coil", T) | matrix_cells("T_mri_coil", pulse_T_mri_coil(ev))
+        row |= pulse_extras(ev)
         rows.append(row)
     return rows
 
@@ -150,44 +186,73 @@ def rows_csv(rows: list[dict], header: list[str]) -> str:
     return buf.getvalue()
 
 
-def targets_csv(targets: dict[str, Target], active_id: str | None) -> str:
-    return rows_csv(target_rows(targets, active_id), TARGET_COLUMNS)
+def targets_csv(
+    targets: dict[str, Target], active_id: str | None, mri_space: str = TEMPLATE_SPACE
+) -> str:
+    return rows_csv(target_rows(targets, active_id, mri_space), TARGET_COLUMNS)
 
 
-def targets_json(targets: dict[str, Target], active_id: str | None) -> dict:
+def frames_json(mri_space: str, head: bool) -> dict:
+    """What the ``_mri`` (and ``_head``) names of a JSON export mean."""
+    frames = {"mri": FRAME_TEXT[mri_space], "coil": COIL_AXES_TEXT}
+    return frames | ({"head": FRAME_TEXT["head"]} if head else {})
+
+
+def targets_json(
+    targets: dict[str, Target], active_id: str | None, mri_space: str = TEMPLATE_SPACE
+) -> dict:
     return {
         "format": "navapp-targets/1",
         "frame": "mri",
+        "mri_space": mri_space,
+        "frames": frames_json(mri_space, head=False),
         "active": active_id,
-        "targets": target_rows(targets, active_id),
+        "targets": target_rows(targets, active_id, mri_space),
     }
 
 
-def pulses_csv(state: SessionState) -> str:
-    return rows_csv(pulse_rows(state), PULSE_COLUMNS)
+def pulses_csv(state: SessionState, mri_space: str = TEMPLATE_SPACE) -> str:
+    return rows_csv(pulse_rows(state, mri_space), PULSE_COLUMNS)
 
 
-def pulses_json(state: SessionState) -> dict:
+def pulses_json(state: SessionState, mri_space: str = TEMPLATE_SPACE) -> dict:
     """The table's rows, each with the full recorded event (poses, covariance, target)."""
-    rows = pulse_rows(state)
+    rows = pulse_rows(state, mri_space)
     for r, p in zip(rows, state.pulses, strict=True):
         r["event"] = p.event.to_json()
-    return {"format": "navapp-pulses/1", "frame": "head", "pulses": rows}
-
-
-def write_exports(state: SessionState, folder: Path) -> list[Path]:
-    """The four export files, each written atomically (a reader never sees half a file)."""
-    out = {
-        "targets.csv": targets_csv(state.targets, state.active_id),
-        "targets.json": json.dumps(targets_json(state.targets, state.active_id), indent=1),
-        "pulses.csv": pulses_csv(state),
-        "pulses.json": json.dumps(pulses_json(state), indent=1),
+    return {
+        "format": "navapp-pulses/1",
+        "frame": "head",
+        "mri_space": mri_space,
+        "frames": frames_json(mri_space, head=True),
+        "pulses": rows,
     }
+
+
+def navapp_files(state: SessionState, mri_space: str = TEMPLATE_SPACE) -> dict[str, str]:
+    """navapp's own four export files, name -> text."""
+    return {
+        "targets.csv": targets_csv(state.targets, state.active_id, mri_space),
+        "targets.json": json.dumps(
+            targets_json(state.targets, state.active_id, mri_space), indent=1
+        ),
+        "pulses.csv": pulses_csv(state, mri_space),
+        "pulses.json": json.dumps(pulses_json(state, mri_space), indent=1),
+    }
+
+
+def write_files(files: dict[str, str], folder: Path) -> list[Path]:
+    """Export files, each written atomically (a reader never sees half a file)."""
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        return [atomicio.write_text(folder / name, text) for name, text in out.items()]
+        return [atomicio.write_text(folder / name, text) for name, text in files.items()]
     except OSError as e:
         raise SessionError(f"{e.filename}: cannot write ({e.strerror})") from None
+
+
+def write_exports(state: SessionState, folder: Path, mri_space: str = TEMPLATE_SPACE) -> list[Path]:
+    """navapp's four export files (``export_formats.write_session_exports``: the others)."""
+    return write_files(navapp_files(state, mri_space), folder)
 
 
 TARGET_COLUMNS = [
@@ -198,6 +263,8 @@ TARGET_COLUMNS = [
     *(f"{k}_{a}" for k in TARGET_VECTORS[2:] for a in "xyz"),
     "source",
     *THRESHOLD_COLUMNS,
+    "mri_space",
+    *_matrix_columns("T_mri_coil"),
 ]
 PULSE_COLUMNS = [
     "index",
@@ -217,4 +284,11 @@ PULSE_COLUMNS = [
     "on_target",
     "axis_hit",
     "sigma_mm",
+    "mri_space",
+    *_matrix_columns("T_head_coil"),
+    *_matrix_columns("T_mri_coil"),
+    "pulse_source",
+    "trigger_time_s",
+    "intensity_pct_mso",
+    *(f"mep_{k}" for k in MEP_FIELDS),
 ]

@@ -1,6 +1,8 @@
 """Targets from a CSV file: the columns ``session.exports`` writes, or only names and points.
 
 Every problem is one ``TargetImportError`` naming the file, the line and the column.
+``PoseTarget`` is a target as other navigators store one (a line and a handle), read by
+``brainsight.py`` and ``localite.py`` and placed on the anatomy by ``target_files.py``.
 """
 
 from __future__ import annotations
@@ -9,6 +11,7 @@ import csv
 import io
 import math
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -23,7 +26,20 @@ from navapp.targeting import OnTargetThresholds, Target, ThresholdsError, text_p
 
 
 class TargetImportError(SessionError):
-    """A targets CSV that cannot be imported; the message names the line and column."""
+    """A targets file that cannot be imported; the message names the line and column."""
+
+
+@dataclass(frozen=True, eq=False)
+class PoseTarget:
+    """A target read from another tool's file, in its file's space (metres, navapp's coil
+    axes): ``origin`` on its line (a coil centre or a target point), ``axis`` into the head,
+    ``handle`` the coil's +x; ``where`` names its line or element for error messages."""
+
+    name: str
+    origin: np.ndarray
+    axis: np.ndarray
+    handle: np.ndarray
+    where: str
 
 
 def _csv_rows(
