@@ -123,12 +123,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_export_session(args: argparse.Namespace) -> int:
-    from navapp.session import open_session, write_exports
+    from navapp.session import FORMATS, open_session, write_session_exports
 
     state = open_session(args.dir)
     for problem in state.problems:
         print(f"warning: {problem}", file=sys.stderr)
-    for path in write_exports(state, Path(args.out or args.dir)):
+    chosen = args.format or ["navapp"]
+    formats = FORMATS if "all" in chosen else tuple(dict.fromkeys(chosen))
+    for path in write_session_exports(state, Path(args.out or args.dir), formats):
         print(f"wrote {path}")
     return 0
 
@@ -236,10 +238,21 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_cmd_run)
 
     x = sub.add_parser(
-        "export-session", help="targets and pulses of a session folder as CSV and JSON"
+        "export-session",
+        help="targets and pulses of a session folder as CSV and JSON, or for Brainsight, "
+        "Localite and BIDS",
     )
     x.add_argument("dir", help="session folder (session.jsonl)")
     x.add_argument("--out", help="where to write (default: the session folder)")
+    x.add_argument(
+        "--format",
+        action="append",
+        choices=("navapp", "brainsight", "localite", "bids", "all"),
+        help="navapp: targets/pulses .csv/.json (the default); brainsight: brainsight.txt; "
+        "localite: InstrumentMarker<time>.xml and TriggerMarkers_Coil0_<time>.xml; bids: "
+        "events.tsv and events.json; all: every one. Repeat to write several; MRI space: "
+        "the template brain's (MNI305), the only brain navapp loads",
+    )
     x.set_defaults(func=_cmd_export_session)
 
     from navapp.cli_calibrate import add_calibrate_parser, add_print_parser

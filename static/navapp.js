@@ -119,7 +119,8 @@ navapp.recordButton = async (button) => {
   });
   setInterval(async () => { try { show(await navapp.json("/api/recording")); } catch (e) { /* offline */ } }, 1000);
 };
-// Import targets from a CSV file: all rows or none; the server's error line is shown as it is.
+// Import targets from a file (navapp or MNI CSV, Brainsight text, Localite XML; the server
+// tells the format from the content): all targets or none; its error line is shown as it is.
 navapp.importTargets = (input, out) => {
   input.addEventListener("change", async () => {
     const file = input.files[0];
@@ -127,7 +128,7 @@ navapp.importTargets = (input, out) => {
     const show = (text, warn) => { out.textContent = text; out.className = warn ? "warn" : ""; navapp.say(text, warn); };
     try {
       const r = await navapp.json(`/api/targets/import?name=${encodeURIComponent(file.name)}`,
-                                  {method: "POST", body: await file.text(), headers: {"Content-Type": "text/csv"}});
+                                  {method: "POST", body: await file.text(), headers: {"Content-Type": "text/plain"}});
       show(`imported ${r.imported.length} target(s) from ${file.name}`);
     } catch (e) { show(`import failed: ${e.message}`, true); }
     input.value = "";  // the same file can be chosen again after a fix

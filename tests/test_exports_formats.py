@@ -137,7 +137,7 @@ def test_vendor_axes_match_their_documented_conventions(
     tmp_path: Path, anatomy: Anatomy, targets: list[Target]
 ) -> None:
     """Brainsight z points out of the head and y along the handle; Localite x into the
-    head and y away from the handle (simnibs nnav.py)."""
+    head and y away from the handle (simnibs/utils/nnav.py)."""
     st = session(tmp_path, anatomy, targets).state
     t = targets[0]
     row = next(ln for ln in brainsight_text(st, "MNI305").splitlines() if ln.startswith("left"))
@@ -270,3 +270,51 @@ def test_a_pose_off_the_head_names_the_marker(anatomy: Anatomy) -> None:
         match=r"^f: line 3, InstrumentMarker 1: cannot place 'M1': 340 mm from the scalp",
     ):
         read_target_file(far, "f", complete(anatomy), place(anatomy))
+
+
+# ---- reachable: the CLI and the web app --------------------------------------------------
+def test_export_session_cli_writes_the_chosen_formats(
+    tmp_path: Path, anatomy: Anatomy, targets: list[Target], capsys
+) -> None:
+    from navapp.cli import main
+
+    s = session(tmp_path / "s", anatomy, targets)
+    s.close()
+    assert main(["export-session", str(tmp_path / "s"), "--out", str(tmp_path / "a")]) == 0
+    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == [
+        "pulses.csv", "pulses.json", "targets.csv", "targets.json"
+    ]  # fmt: skip
+    out = tmp_path / "b"
+    args = ["export-session", str(tmp_path / "s"), "--out", str(out), "--format", "brainsight"]
+    assert main([*args, "--format", "bids"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["brainsight.txt", "events.json", "events.tsv"]
+    assert main(["export-session", str(tmp_path / "s"), "--out", str(out), "--format", "all"]) == 0
+    assert len(list(out.glob("InstrumentMarker*.xml"))) == 1 and (out / "targets.csv").exists()
+    assert "wrote" in capsys.readouterr().out
+
+
+def test_web_app_serves_the_exports_and_imports_vendor_files() -> None:
+    from apiclient import send
+
+    from navapp.devtools import demo_server
+
+    with demo_server(image_scale=1 / 4, min_frames=3) as (_, server):
+        app = server.app
+        port = server.port
+        assert send(port, "POST", "/api/targets", {"label": "C4", "name": "right M1"}).status == 201
+        state = app.session.state
+        for name in ("brainsight.txt", "localite-instrument-markers.xml", "events.tsv"):
+            r = send(port, "GET", f"/api/session/{name}")
+            assert r.status == 200, (name, r.body[:200])
+        bs = send(port, "GET", "/api/session/brainsight.txt").body.decode()
+        xml = send(port, "GET", "/api/session/localite-instrument-markers.xml").body.decode()
+        n = len(state.targets)
+        for body, ctype in ((bs, "text/plain"), (xml, "application/xml")):
+            r = send(port, "POST", "/api/targets/import?name=f", body.encode(), content_type=ctype)
+            assert r.status == 201, r.body[:300]
+        assert len(app.session.state.targets) == 3 * n
+        names = [t.name for t in app.session.state.targets.values()]
+        assert names.count("right M1") == 3
+        bad = send(port, "POST", "/api/targets/import?name=x.txt", b"what\n", content_type=None)
+        assert bad.status == 400 and bad.error.startswith("x.txt: unknown target file format")
+        assert len(app.session.state.targets) == 3 * n

@@ -6,8 +6,9 @@ handle, y = z x x. The other tools name the same coil with other axes, so a pose
 
 - **Brainsight** (simnibs ``simnibs/utils/nnav.py``, ``brainsight._simnibs2brainsight``:
   ``pose_simnibs = pose_brainsight @ diag(-1, 1, -1)``; SimNIBS's coil z points into the
-  head and its y "is a prolongation of the handle", ``docs/documentation/sim_struct/
-  position.rst``): x = navapp y, y = navapp x (the handle), z = -navapp z (out of the head).
+  head and its y "is a prolongation of the handle", simnibs
+  ``docs/documentation/sim_struct/position.rst``): x = navapp y, y = navapp x (the
+  handle), z = -navapp z (out of the head).
 - **Localite** (the same file, ``localite._simnibs2localite``: ``pose_simnibs =
   pose_localite @ [[0,0,1],[0,-1,0],[1,0,0]]``): x = navapp z (into the head),
   y = -navapp x (away from the handle), z = -navapp y.

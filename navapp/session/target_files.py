@@ -57,11 +57,19 @@ def detect_format(text: str, where: str) -> str:
         if any(ln.startswith(("# Version:", "# Target Name")) for ln in lines[:50]):
             return "brainsight"
         raise TargetImportError(f"{where}: {UNKNOWN}")
-    cells = [c.strip().lower() for c in next(csv.reader([first]), [])]
+    if not first.strip():
+        raise TargetImportError(f"{where}: empty file (expected a header line)")
+    cells = [c.strip().strip('"').strip().lower() for c in first.split(",")]
     if "point_mri_x_mm" in cells:
         return "navapp"
     if all(c in cells for c in MNI_COLUMNS):
         return "mni"
+    if len(cells) > 1:
+        have = ", ".join(c[:40] for c in cells[:20])
+        raise TargetImportError(
+            f"{where}: line 1: missing column(s): navapp's point_mri_x_mm, point_mri_y_mm, "
+            f"point_mri_z_mm or MNI name, x, y, z (have: {have})"
+        )
     raise TargetImportError(f"{where}: {UNKNOWN}")
 
 

@@ -43,10 +43,12 @@ from navapp.server.service.mailbox import Broadcast, Mailbox
 from navapp.session import (
     AcceptedRegistration,
     PendingTarget,
+    PoseTarget,
     Session,
     SessionError,
     TargetImportError,
-    read_targets_csv,
+    mri_space_label,
+    read_target_file,
 )
 from navapp.targeting import (
     FAR_M,
@@ -59,6 +61,7 @@ from navapp.targeting import (
     cortex_offset_problem,
     default_target_name,
     stimulation_event,
+    target_from_axis,
     target_from_cortex_point,
     target_from_label,
     text_problem,
@@ -501,15 +504,21 @@ class NavApp:
             "undo": self.undo_json(),
         }
 
-    async def import_targets_csv(self, text: str, where: str = "targets.csv") -> list[str]:
-        """Add the targets of a CSV (``session.read_targets_csv``); none if any row is bad.
-        Parsing and placing run on a worker: a file of hundreds of rows takes a while."""
+    @property
+    def mri_space(self) -> str:
+        """The exports' label of the brain's MRI frame (``MNI305``: the template)."""
+        return mri_space_label(self.anatomy.mri_space)
+
+    async def import_target_file(self, text: str, where: str = "targets.csv") -> list[str]:
+        """Add the targets of a file (navapp or MNI CSV, Brainsight text, Localite XML,
+        ``session.read_target_file``); none if any is bad. Parsing and placing run on a
+        worker: a file of hundreds of rows takes a while."""
         loop = asyncio.get_running_loop()
-        targets = await loop.run_in_executor(self.request_pool, self.parse_targets_csv, text, where)
+        targets = await loop.run_in_executor(self.request_pool, self.parse_target_file, text, where)
         return [self._add(t, activate=False) for t in targets]
 
-    def parse_targets_csv(self, text: str, where: str = "targets.csv") -> list[Target]:
-        """The targets of a CSV, each point checked against the cortex (any thread)."""
+    def parse_target_file(self, text: str, where: str = "targets.csv") -> list[Target]:
+        """The targets of a file, each point checked against the cortex (any thread)."""
 
         def complete(name: str, point_mri: np.ndarray) -> Target:
             try:
@@ -517,13 +526,18 @@ class NavApp:
             except AnatomyError as e:
                 raise ValueError(str(e)) from None
 
+        def place(p: PoseTarget) -> Target:
+            return target_from_axis(self.anatomy, p.origin, p.axis, p.handle, p.name)
+
         def check(point_mri: np.ndarray) -> str | None:
             return cortex_offset_problem(
                 self.anatomy, point_mri, self.max_target_offset_mm, unit_m=1e-3
             )
 
         try:
-            return read_targets_csv(text, where, complete, check, MAX_IMPORT_TARGETS)
+            return read_target_file(
+                text, where, complete, place, check, self.mri_space, MAX_IMPORT_TARGETS
+            )
         except TargetImportError as e:
             raise AppError(str(e)) from None
 

@@ -1,13 +1,10 @@
 """What the session folder records, over HTTP: pulses, the registration steps, the
-session's exports (targets and pulses as CSV and JSON) and live recordings."""
+session's exports (navapp's CSV and JSON, Brainsight, Localite, BIDS) and live recordings."""
 
 from __future__ import annotations
 
 import asyncio
 import dataclasses
-import json
-from collections.abc import Callable
-from typing import Any
 
 from aiohttp import web
 
@@ -67,26 +64,31 @@ async def session_export(request: web.Request) -> web.Response:
 
 
 async def session_file(request: web.Request) -> web.Response:
-    """targets.csv/json, pulses.csv/json: the Brainsight/Localite-like exports, written
-    on a worker from a copy of the state (thousands of pulses take a while)."""
+    """One export (``session.WEB_FILES``: navapp's CSV and JSON, Brainsight, Localite,
+    BIDS), written on a worker from a copy of the state (thousands of pulses take a
+    while); the download keeps the file's own name (Localite's carry a time stamp)."""
     app = request.app[APP_KEY]
     name = request.match_info["name"]
-    if name not in EXPORTS:
-        raise NotFoundError(f"unknown export {name!r} ({', '.join(EXPORTS)})")
+    if name not in session_io.WEB_FILES:
+        raise NotFoundError(f"unknown export {name!r} ({', '.join(session_io.WEB_FILES)})")
     st = app.session.state
     copy = dataclasses.replace(st, targets=dict(st.targets), pulses=list(st.pulses))
     loop = asyncio.get_running_loop()
-    body = await loop.run_in_executor(app.request_pool, EXPORTS[name], copy)
-    kind = "text/csv" if name.endswith(".csv") else "application/json"
-    disposition = f'attachment; filename="{name}"'
-    return web.Response(text=body, content_type=kind, headers={"Content-Disposition": disposition})
+    build = session_io.WEB_FILES[name]
+    filename, body = await loop.run_in_executor(app.request_pool, build, copy, app.mri_space)
+    disposition = f'attachment; filename="{filename}"'
+    return web.Response(
+        text=body, content_type=CONTENT_TYPES[name.rsplit(".", 1)[1]],
+        headers={"Content-Disposition": disposition},
+    )  # fmt: skip
 
 
-EXPORTS: dict[str, Callable[[Any], str]] = {
-    "targets.csv": lambda st: session_io.targets_csv(st.targets, st.active_id),
-    "targets.json": lambda st: json.dumps(session_io.targets_json(st.targets, st.active_id)),
-    "pulses.csv": session_io.pulses_csv,
-    "pulses.json": lambda st: json.dumps(session_io.pulses_json(st)),
+CONTENT_TYPES = {
+    "csv": "text/csv",
+    "json": "application/json",
+    "txt": "text/plain",
+    "xml": "application/xml",
+    "tsv": "text/tab-separated-values",
 }
 
 

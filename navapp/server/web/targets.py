@@ -120,13 +120,15 @@ async def set_active(request: web.Request) -> web.Response:
 
 
 async def import_targets(request: web.Request) -> web.Response:
-    """A targets CSV as the body (columns as in targets.csv); all rows or none."""
-    raw = await read_body(request, MAX_CSV_BYTES, "targets CSV")
+    """A targets file as the body, its format told from the content (navapp's targets.csv,
+    a name,x,y,z CSV in MNI mm, a Brainsight text export, a Localite InstrumentMarker XML);
+    all targets or none."""
+    raw = await read_body(request, MAX_CSV_BYTES, "targets file")
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as e:
-        raise AppError(f"targets CSV: not UTF-8 text (byte {e.start})") from None
+        raise AppError(f"targets file: not UTF-8 text (byte {e.start})") from None
     app = request.app[APP_KEY]
     where = checked_text(request.query.get("name", "targets.csv"), "name", 200)
-    ids = await app.import_targets_csv(text, where)
+    ids = await app.import_target_file(text, where)
     return web.json_response({"imported": ids, **app.targets_json()}, status=201)
