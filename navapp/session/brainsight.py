@@ -28,7 +28,7 @@ from navapp import __version__
 from navapp.session.pulse_fields import pulse_extras, pulse_T_mri_coil, pulse_unix
 from navapp.session.spaces import C_BRAINSIGHT, from_vendor_mm, rotation_problem, to_vendor_mm
 from navapp.session.state import SessionState
-from navapp.session.targets_import import PoseTarget, TargetImportError
+from navapp.session.targets_import import PoseTarget, TargetImportError, number_cell
 from navapp.targeting import Target, coil_pose
 
 MATRIX = ("m0n0", "m0n1", "m0n2", "m1n0", "m1n1", "m1n2", "m2n0", "m2n1", "m2n2")
@@ -191,17 +191,7 @@ def _row_pose(row: dict[str, str], n: int, where: str) -> np.ndarray | None:
         return None
 
     def num(c: str) -> float:
-        raw = (row.get(c) or "").strip()
-        try:
-            v = float(raw)
-        except ValueError:
-            got = "no value" if raw in ("", NULL) else f"got {raw!r:.40}"
-            raise TargetImportError(
-                f"{where}: line {n}, column {c}: expected a number, {got}"
-            ) from None
-        if not math.isfinite(v):
-            raise TargetImportError(f"{where}: line {n}, column {c}: not finite")
-        return v
+        return number_cell(row.get(c) or "", f"{where}: line {n}, column {c}")
 
     M = np.eye(4)
     M[:3, 3] = [num(c) for c in LOC]

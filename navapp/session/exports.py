@@ -198,17 +198,18 @@ def frames_json(mri_space: str, head: bool) -> dict:
     return frames | ({"head": FRAME_TEXT["head"]} if head else {})
 
 
+def _document(kind: str, frame: str, mri_space: str, rows: list[dict], **more: object) -> dict:
+    """A JSON export: its format and frame, what its frames mean, then its rows."""
+    head = {"format": f"navapp-{kind}/1", "frame": frame, "mri_space": mri_space}
+    frames = frames_json(mri_space, head=frame == "head")
+    return head | {"frames": frames} | more | {kind: rows}
+
+
 def targets_json(
     targets: dict[str, Target], active_id: str | None, mri_space: str = TEMPLATE_SPACE
 ) -> dict:
-    return {
-        "format": "navapp-targets/1",
-        "frame": "mri",
-        "mri_space": mri_space,
-        "frames": frames_json(mri_space, head=False),
-        "active": active_id,
-        "targets": target_rows(targets, active_id, mri_space),
-    }
+    rows = target_rows(targets, active_id, mri_space)
+    return _document("targets", "mri", mri_space, rows, active=active_id)
 
 
 def pulses_csv(state: SessionState, mri_space: str = TEMPLATE_SPACE) -> str:
@@ -220,13 +221,7 @@ def pulses_json(state: SessionState, mri_space: str = TEMPLATE_SPACE) -> dict:
     rows = pulse_rows(state, mri_space)
     for r, p in zip(rows, state.pulses, strict=True):
         r["event"] = p.event.to_json()
-    return {
-        "format": "navapp-pulses/1",
-        "frame": "head",
-        "mri_space": mri_space,
-        "frames": frames_json(mri_space, head=True),
-        "pulses": rows,
-    }
+    return _document("pulses", "head", mri_space, rows)
 
 
 def navapp_files(state: SessionState, mri_space: str = TEMPLATE_SPACE) -> dict[str, str]:

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import csv
 import io
-import math
 from collections.abc import Callable
 from dataclasses import replace
 
@@ -30,6 +29,7 @@ from navapp.session.targets_import import (
     PoseTarget,
     TargetImportError,
     csv_text_value,
+    number_cell,
     read_targets_csv,
 )
 from navapp.targeting import MNI305_TO_MNI152_MM, Target, text_problem
@@ -163,18 +163,10 @@ def _read_mni_csv(
         problem = text_problem(name, "name")
         if problem:
             raise TargetImportError(f"{where}: line {n}, column {problem}")
-        xyz = []
-        for c in "xyz":
-            raw = cell(c)
-            try:
-                v = float(raw)
-            except ValueError:
-                raise TargetImportError(
-                    f"{where}: line {n}, column {c}: expected a number (MNI mm), got {raw!r:.40}"
-                ) from None
-            if not math.isfinite(v):
-                raise TargetImportError(f"{where}: line {n}, column {c}: not finite")
-            xyz.append(v)
+        xyz = [
+            number_cell(cell(c), f"{where}: line {n}, column {c}", "a number (MNI mm)")
+            for c in "xyz"
+        ]
         point = _mni305_from_mni152_mm(np.array(xyz)) * 1e-3
         problem = check(point) if check is not None else None
         if problem:

@@ -118,16 +118,7 @@ def read_targets_csv(
         n = reader.line_num
 
         def num(c: str, row: dict = row, n: int = n) -> float:
-            raw = (row.get(c) or "").strip()
-            try:
-                v = float(raw)
-            except ValueError:
-                raise TargetImportError(
-                    f"{where}: line {n}, column {c}: expected a number, got {raw!r:.40}"
-                ) from None
-            if not math.isfinite(v):
-                raise TargetImportError(f"{where}: line {n}, column {c}: not finite ({_cut(raw)})")
-            return v
+            return number_cell(row.get(c) or "", f"{where}: line {n}, column {c}")
 
         if not any((v or "").strip() for v in row.values() if isinstance(v, str)):
             continue
@@ -190,6 +181,20 @@ def read_targets_csv(
             )
         )
     return out
+
+
+def number_cell(raw: str, at: str, what: str = "a number") -> float:
+    """A cell as a finite number, else one line ``<at>: expected <what>, got ...``
+    (Brainsight's ``(null)``: no value)."""
+    raw = raw.strip()
+    try:
+        v = float(raw)
+    except ValueError:
+        got = "no value" if raw == "(null)" else f"got {raw!r:.40}"
+        raise TargetImportError(f"{at}: expected {what}, {got}") from None
+    if not math.isfinite(v):
+        raise TargetImportError(f"{at}: not finite ({_cut(raw)})")
+    return v
 
 
 def _cut(text: str, n: int = 40) -> str:
