@@ -24,6 +24,7 @@ from apiclient import JSON, Answer, send
 from navapp.devtools import demo_server
 from navapp.server.service.loop_thread import wait_until
 from navapp.server.web.server import Server
+from navapp.session import WEB_FILES
 
 SEED = 20250110
 REQUESTS = 400
@@ -172,7 +173,15 @@ def csv_body(rng: random.Random, server: Server) -> tuple[bytes, str | None, boo
         "nan,NaN,1,2",
         ",1,2,3",
     ]
-    kind = rng.randrange(5)
+    kind = rng.randrange(7)
+    if kind == 5:  # another tool's file, as exported, cut short or with a cell spoiled
+        name = rng.choice(["brainsight.txt", "localite-instrument-markers.xml"])
+        text = send(server.port, "GET", f"/api/session/{name}").body.decode()
+        text = rng.choice([text, text[: len(text) // 2], text.replace("0", "x", 1)])
+        return text.encode(), rng.choice(["text/plain", "application/xml", None]), False
+    if kind == 6:
+        text = "name,x,y,z\n" + rng.choice(["DLPFC,-38,44,26", "far,900,0,0", "bad,1,2"]) + "\n"
+        return text.encode(), "text/csv", False
     if kind == 0:
         text = head + "\n".join(rng.sample(rows, rng.randrange(1, 4))) + "\n"
     elif kind == 1:
@@ -275,10 +284,7 @@ def makers(server: Server) -> dict[tuple[str, str], Maker]:
         ),
         ("GET", "/api/session"): get(pick("/api/session")),
         ("GET", "/api/session/{name}"): get(
-            lambda rng: (
-                "/api/session/"
-                + rng.choice(["targets.csv", "targets.json", "pulses.csv", "pulses.json", "x.exe"])
-            )
+            lambda rng: "/api/session/" + rng.choice([*WEB_FILES, "x.exe"])
         ),
         ("POST", "/api/targets/import"): post(
             lambda rng: (

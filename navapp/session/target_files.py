@@ -37,8 +37,8 @@ from navapp.targeting import MNI305_TO_MNI152_MM, Target, text_problem
 FORMATS = ("navapp", "mni", "brainsight", "localite")
 MNI_COLUMNS = ("name", "x", "y", "z")
 UNKNOWN = (
-    "unknown target file format (expected a navapp targets CSV, a CSV with columns "
-    "name,x,y,z in MNI mm, a Brainsight text export or a Localite InstrumentMarker XML)"
+    "unknown target file format (expected a navapp targets CSV, an MNI CSV name,x,y,z, "
+    "a Brainsight text export or a Localite InstrumentMarker XML)"
 )
 
 Complete = Callable[[str, np.ndarray], Target]  # (name, point_mri in m) -> Target
@@ -65,7 +65,8 @@ def detect_format(text: str, where: str) -> str:
     if all(c in cells for c in MNI_COLUMNS):
         return "mni"
     if len(cells) > 1:
-        have = ", ".join(c[:40] for c in cells[:20])
+        have = ", ".join(cells)
+        have = have if len(have) <= 80 else have[:77] + "..."
         raise TargetImportError(
             f"{where}: line 1: missing column(s): navapp's point_mri_x_mm, point_mri_y_mm, "
             f"point_mri_z_mm or MNI name, x, y, z (have: {have})"
