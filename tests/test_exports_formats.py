@@ -6,7 +6,7 @@ from __future__ import annotations
 import csv
 import io
 import json
-from dataclasses import replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +33,7 @@ from navapp.session.localite import (
     trigger_markers_xml,
 )
 from navapp.targeting import (
+    StimulationEvent,
     Target,
     coil_pose_for_target,
     stimulation_event,
@@ -318,3 +319,58 @@ def test_web_app_serves_the_exports_and_imports_vendor_files() -> None:
         bad = send(port, "POST", "/api/targets/import?name=x.txt", b"what\n", content_type=None)
         assert bad.status == 400 and bad.error.startswith("x.txt: unknown target file format")
         assert len(app.session.state.targets) == 3 * n
+
+
+def test_a_three_decimal_brainsight_file_is_read_as_a_rotation(
+    anatomy: Anatomy, targets: list[Target]
+) -> None:
+    """Brainsight 8 writes 3 decimals: the block is a rotation only to ~1e-3, and is read
+    as the nearest one."""
+    t = targets[1]
+    M = coil_pose_for_target(t)[:3, :3] @ np.array([[0, 1, 0], [1, 0, 0], [0, 0, -1.0]])
+    cells = [f"{v:.3f}" for v in (*(t.point_mri * 1e3), *M.T.reshape(-1))]
+    text = BS_HEAD.replace("14", "8").replace("Q:", "") + "\t".join(["T", *cells]) + "\n"
+    (got,) = read_target_file(text, "v8.txt", complete(anatomy), place(anatomy))
+    np.testing.assert_allclose(got.axis_mri, t.axis_mri, atol=3e-3)
+    np.testing.assert_allclose(got.point_mri, t.point_mri, atol=1e-3)
+    assert abs(got.handle_mri @ got.axis_mri) < 1e-9
+
+
+@dataclass(frozen=True, eq=False)
+class PulseWithMep(StimulationEvent):
+    """A pulse as the EMG work records it (``mep``, ``intensity_pct_mso``), so the
+    exports' MEP cells are seen filled before that lands."""
+
+    mep: dict | None = None
+    intensity_pct_mso: float | None = None
+
+
+def test_mep_values_reach_every_export(
+    tmp_path: Path, anatomy: Anatomy, targets: list[Target]
+) -> None:
+    st = session(tmp_path, anatomy, targets).state
+    mep = {"amplitude_uv": 812.5, "latency_ms": 22.4, "baseline_uv": 6.1, "rejected": False}
+    p = st.pulses[0]
+    ev = PulseWithMep(**{f.name: getattr(p.event, f.name) for f in fields(p.event)}, mep=mep,
+                      intensity_pct_mso=55.0)  # fmt: skip
+    st.pulses[0] = replace(p, event=ev)
+    row = next(csv.DictReader(io.StringIO(pulses_csv(st))))
+    assert (row["mep_amplitude_uv"], row["mep_latency_ms"], row["mep_rejected"]) == (
+        "812.5",
+        "22.4",
+        "0",
+    )
+    assert row["intensity_pct_mso"] == "55.0"
+    bs = brainsight_text(st, "MNI305").splitlines()
+    head = next(ln for ln in bs if ln.startswith("# Sample Name"))[2:].split("\t")
+    sample = dict(
+        zip(head, next(ln for ln in bs if ln.startswith("Sample 1")).split("\t"), strict=True)
+    )
+    assert sample["EMG Peak-to-peak 1"] == "812.500000" and sample["Stim. Power A"] == "55.000000"
+    xml = trigger_markers_xml(st, "MNI305")
+    assert '<Value key="mepAmplitude" response="812.5"/>' in xml
+    assert '<Value key="mepMaxTime" response="22400.0"/>' in xml
+    ev_row = next(
+        csv.DictReader(io.StringIO(export_files(st, "bids")["events.tsv"]), delimiter="\t")
+    )
+    assert ev_row["mep_amplitude_uv"] == "812.5" and ev_row["intensity_pct_mso"] == "55.0"

@@ -72,12 +72,18 @@ def to_vendor_mm(T_mri_coil: np.ndarray, C: np.ndarray) -> np.ndarray:
 
 
 def from_vendor_mm(M: np.ndarray, C: np.ndarray) -> np.ndarray:
-    """A vendor's 4x4 (millimetres, its axes) as a navapp pose (metres, navapp axes)."""
+    """A vendor's 4x4 (millimetres, its axes) as a navapp pose (metres, navapp axes); the
+    rotation is the one nearest the file's 3x3 block, which a file with 3 or 4 decimals
+    holds only to about 1e-3."""
     M = np.asarray(M, float)
-    return make_T(M[:3, :3] @ C.T, M[:3, 3] * 1e-3)
+    U, _, Vt = np.linalg.svd(M[:3, :3])
+    return make_T(U @ Vt @ C.T, M[:3, 3] * 1e-3)
 
 
-def rotation_problem(R: np.ndarray, tol: float = 1e-3) -> str | None:
+ROTATION_TOL = 1e-2  # Brainsight 8 writes 3 decimals: its blocks are orthonormal to ~2e-3
+
+
+def rotation_problem(R: np.ndarray, tol: float = ROTATION_TOL) -> str | None:
     """Why a 3x3 block is not a rotation (orthonormal columns, right-handed), or None."""
     R = np.asarray(R, float)
     err = float(np.max(np.abs(R.T @ R - np.eye(3))))
