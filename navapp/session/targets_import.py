@@ -1,6 +1,8 @@
 """Targets from a CSV file: the columns ``session.exports`` writes, or only names and points.
 
 Every problem is one ``TargetImportError`` naming the file, the line and the column.
+``PoseTarget`` is a target as other navigators store one (a line and a handle), read by
+``brainsight.py`` and ``localite.py`` and placed on the anatomy by ``target_files.py``.
 """
 
 from __future__ import annotations
@@ -9,6 +11,7 @@ import csv
 import io
 import math
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -23,7 +26,20 @@ from navapp.targeting import OnTargetThresholds, Target, ThresholdsError, text_p
 
 
 class TargetImportError(SessionError):
-    """A targets CSV that cannot be imported; the message names the line and column."""
+    """A targets file that cannot be imported; the message names the line and column."""
+
+
+@dataclass(frozen=True, eq=False)
+class PoseTarget:
+    """A target read from another tool's file, in its file's space (metres, navapp's coil
+    axes): ``origin`` on its line (a coil centre or a target point), ``axis`` into the head,
+    ``handle`` the coil's +x; ``where`` names its line or element for error messages."""
+
+    name: str
+    origin: np.ndarray
+    axis: np.ndarray
+    handle: np.ndarray
+    where: str
 
 
 def _csv_rows(
@@ -102,16 +118,7 @@ def read_targets_csv(
         n = reader.line_num
 
         def num(c: str, row: dict = row, n: int = n) -> float:
-            raw = (row.get(c) or "").strip()
-            try:
-                v = float(raw)
-            except ValueError:
-                raise TargetImportError(
-                    f"{where}: line {n}, column {c}: expected a number, got {raw!r:.40}"
-                ) from None
-            if not math.isfinite(v):
-                raise TargetImportError(f"{where}: line {n}, column {c}: not finite ({_cut(raw)})")
-            return v
+            return number_cell(row.get(c) or "", f"{where}: line {n}, column {c}")
 
         if not any((v or "").strip() for v in row.values() if isinstance(v, str)):
             continue
@@ -174,6 +181,20 @@ def read_targets_csv(
             )
         )
     return out
+
+
+def number_cell(raw: str, at: str, what: str = "a number") -> float:
+    """A cell as a finite number, else one line ``<at>: expected <what>, got ...``
+    (Brainsight's ``(null)``: no value)."""
+    raw = raw.strip()
+    try:
+        v = float(raw)
+    except ValueError:
+        got = "no value" if raw == "(null)" else f"got {raw!r:.40}"
+        raise TargetImportError(f"{at}: expected {what}, {got}") from None
+    if not math.isfinite(v):
+        raise TargetImportError(f"{at}: not finite ({_cut(raw)})")
+    return v
 
 
 def _cut(text: str, n: int = 40) -> str:
