@@ -923,12 +923,20 @@ def stimulation_uncertainty(
 # --------------------------------------------------------------------------- pulses
 
 
+# What fires a pulse: a key or button, a serial trigger box, an LSL marker, the simulator.
+PULSE_SOURCES = ("manual", "serial", "lsl", "sim")
+
+
 @dataclass(frozen=True, eq=False)
 class StimulationEvent:
     """One TMS pulse: when, where the coil was, what it hit, against which target, and how
     sure the tracking was. ``time_s`` is on the session clock of the poses
     (``navapp.clock``), ``time_unix`` the same instant as Unix time (None in journals
-    written before it was recorded)."""
+    written before it was recorded). ``source`` says what fired it (``PULSE_SOURCES``);
+    ``trigger_time_s`` is a device's own time of the pulse on the same clock (None for a
+    key or button), and ``time_s`` the time the pose refers to: for a trigger, the pose
+    interpolated at the trigger's time (``navapp.pose_history``), no pose when the coil
+    was not tracked then."""
 
     time_s: float
     T_head_coil: np.ndarray | None
@@ -941,11 +949,15 @@ class StimulationEvent:
     on_target: bool | None = None
     label: str = ""
     time_unix: float | None = None
+    source: str = "manual"
+    trigger_time_s: float | None = None
 
     def to_json(self) -> dict:
         return {
             "time_s": self.time_s,
             "time_unix": self.time_unix,
+            "source": self.source,
+            "trigger_time_s": self.trigger_time_s,
             "T_head_coil": as_list(self.T_head_coil),
             "T_head_mri": as_list(self.T_head_mri),
             "stim": None if self.stim is None else self.stim.to_json(),
@@ -974,7 +986,16 @@ class StimulationEvent:
             d.get("on_target"),
             str(d.get("label", "")),
             None if d.get("time_unix") is None else float(d["time_unix"]),
+            pulse_source(d.get("source", "manual")),
+            None if d.get("trigger_time_s") is None else float(d["trigger_time_s"]),
         )
+
+
+def pulse_source(value: object) -> str:
+    """``value`` if it names a pulse source, else a ``ValueError`` saying which are."""
+    if value not in PULSE_SOURCES:
+        raise ValueError(f"source: expected one of {', '.join(PULSE_SOURCES)}, got {value!r:.40}")
+    return str(value)
 
 
 def stimulation_event(
@@ -989,8 +1010,11 @@ def stimulation_event(
     on_target: bool | None = None,
     label: str = "",
     time_unix: float | None = None,
+    source: str = "manual",
+    trigger_time_s: float | None = None,
 ) -> StimulationEvent:
-    """Record a pulse from this frame's poses: computes the point, errors and uncertainty."""
+    """Record a pulse from this frame's poses (or those interpolated at a trigger's time):
+    computes the point, errors and uncertainty."""
     stim = stimulation_point(anatomy, T_head_coil, T_head_mri)
     errors = None if target is None else guidance_errors(target, T_head_coil, stim, T_head_mri)
     unc = stimulation_uncertainty(stim, T_head_coil, cov_head_coil, perturbation)
@@ -1006,4 +1030,6 @@ def stimulation_event(
         on_target,
         label,
         None if time_unix is None else float(time_unix),
+        pulse_source(source),
+        None if trigger_time_s is None else float(trigger_time_s),
     )

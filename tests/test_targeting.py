@@ -287,3 +287,18 @@ def test_stimulation_event_json_round_trip(template: Anatomy) -> None:
     lost = stimulation_event(13.0, template, None)
     assert lost.stim is None and lost.errors is None and lost.uncertainty is None
     assert StimulationEvent.from_json(json.loads(json.dumps(lost.to_json()))).stim is None
+
+
+def test_a_pulse_says_what_fired_it_and_old_records_still_load(template: Anatomy) -> None:
+    T = coil_pose_for_target(target_from_label(template, "C3"), None, gap_m=0.002)
+    ev = stimulation_event(20.0, template, T, source="serial", trigger_time_s=19.995)
+    d = json.loads(json.dumps(ev.to_json()))
+    assert (d["source"], d["trigger_time_s"]) == ("serial", 19.995)
+    back = StimulationEvent.from_json(d)
+    assert (back.source, back.trigger_time_s) == ("serial", 19.995)
+    # A journal written before pulses had a source: a key press, no device time.
+    del d["source"], d["trigger_time_s"]
+    old = StimulationEvent.from_json(d)
+    assert (old.source, old.trigger_time_s) == ("manual", None)
+    with pytest.raises(ValueError, match="source: expected one of manual, serial, lsl, sim"):
+        stimulation_event(20.0, template, T, source="pedal")
