@@ -45,6 +45,7 @@ CORE = (
     "navapp.frames",
     "navapp.pipeline",
     "navapp.poses_jsonl",
+    "navapp.pose_history",
 )
 CORE_WITH_FILES = (
     "navapp.atomicio",
@@ -75,6 +76,7 @@ SHELL = (
     "navapp.report",
     "navapp.qa",
     "navapp.paperbench",
+    "navapp.lab",
 )
 SIM = "navapp.sim"
 # Besides the simulator itself, tests and benchmarks: the CLI (`navapp simulate`), the

@@ -36,6 +36,7 @@ from navapp.frames import FrameSet
 from navapp.geometry import inv_T
 from navapp.memory import release_periodically
 from navapp.pipeline import NavigationPipeline, NavState, mri_ray
+from navapp.pose_history import PoseHistory, PoseSample
 from navapp.server.service.calibrate import CalibrationSteps
 from navapp.server.service.errors import AppError, NotFoundError
 from navapp.server.service.latency import LatencyLog, LoopLag, TrackingRate
@@ -71,6 +72,9 @@ MAX_LABEL_CHARS = 16  # EEG positions: "C3", "FCC3h"
 MAX_PULSE_LABEL_CHARS = 200
 MAX_IMPORT_TARGETS = 500
 MAX_NUDGE_MM = 20.0  # a pending target is adjusted in small steps; farther: click again
+# A device's trigger waits this long (s) for the frame after it to be tracked, so its pose
+# can be interpolated; then it is logged with what the history holds (no pose if none).
+TRIGGER_WAIT_S = 1.0
 
 
 class Source(Protocol):
@@ -142,6 +146,9 @@ class NavApp:
             source="given" if T_head_mri is not None else "identity"
         )
         self.pulses: list[StimulationEvent] = []
+        # The coil's recent poses, so a device's pulse gets the pose at its own time.
+        self.pose_history = PoseHistory()
+        self._waiting_triggers: list[tuple[float, str, str]] = []  # (time_s, source, label)
         self.frames: Mailbox[FrameSet] = Mailbox()
         self.states: Broadcast[NavState] = Broadcast()
         self.latency = LatencyLog()
@@ -168,6 +175,7 @@ class NavApp:
         self.recorder: LiveRecorder | None = None
         self.last_recording: dict | None = None
         self.devices: Any = None  # the browser cameras (devices.py), set by the front door
+        self.lab: Any = None  # trigger inputs and LSL outlets (navapp/lab), set by launch
         self.calibration = CalibrationSteps(self)
 
     def _calibrated_rig(self) -> Rig | None:
@@ -274,6 +282,11 @@ class NavApp:
             self.frames_tracked += 1
             self.tracking_rate.tracked(self.clock.now_s())
             self.latency.add("tracked", state.latency_ms)
+            self.remember_pose(
+                PoseSample(
+                    state.timestamp_s, state.T_head_coil, state.cov_head_coil, state.on_target
+                )
+            )
             self.states.publish(state)
             if self.recorder is not None:
                 self.recorder.offer_state(state)  # its poses.jsonl line; never blocks
@@ -542,27 +555,80 @@ class NavApp:
             raise AppError(str(e)) from None
 
     # ---- pulses -------------------------------------------------------------------------
-    def log_pulse(self, label: str = "") -> StimulationEvent:
-        """Record a pulse with this frame's poses; fsync'd to the journal before returning."""
+    def log_pulse(
+        self, label: str = "", *, source: str = "manual", time_s: float | None = None
+    ) -> StimulationEvent:
+        """Record a pulse; fsync'd to the journal before returning. Without ``time_s`` (a
+        key or button): now, with this frame's poses. With ``time_s`` (a device's trigger,
+        session clock): the coil pose interpolated at that time from the recent frames,
+        none if the coil was not tracked then or the time is outside the history."""
         label = checked_text(label, "label", MAX_PULSE_LABEL_CHARS)
-        st = self.state
         target = self.targets.get(self.active_id) if self.active_id else None
-        t_s = self.clock.now_s()
-        ev = stimulation_event(
-            t_s,
-            self.anatomy,
-            None if st is None else st.T_head_coil,
-            self.navigator.T_head_mri,
-            target,
-            None if st is None else st.cov_head_coil,
-            on_target=None if st is None else st.on_target,
-            label=label,
-            time_unix=self.clock.unix(t_s),
-        )
+        if time_s is None:
+            st = self.state
+            t_s = self.clock.now_s()
+            T, cov = (None, None) if st is None else (st.T_head_coil, st.cov_head_coil)
+            on = None if st is None else st.on_target
+        else:
+            t_s = float(time_s)
+            at = self.pose_history.at(t_s)
+            T, cov, on = (
+                (None, None, None)
+                if at is None
+                else (at.T_head_coil, at.cov_head_coil, at.on_target)
+            )
+        try:
+            ev = stimulation_event(
+                t_s,
+                self.anatomy,
+                T,
+                self.navigator.T_head_mri,
+                target,
+                cov,
+                on_target=on,
+                label=label,
+                time_unix=self.clock.unix(t_s),
+                source=source,
+                trigger_time_s=time_s,
+            )
+        except ValueError as e:
+            raise AppError(str(e)) from None
         self.session.pulse(ev)
         self.pulses.append(ev)
         self._changed("pulse")
         return ev
+
+    def remember_pose(self, sample: PoseSample) -> None:
+        """Keep a tracked frame's coil pose (on the loop), and log the device pulses that
+        were waiting for a frame at or after their time."""
+        self.pose_history.add(sample)
+        self._log_waiting_triggers(sample.time_s)
+
+    def trigger_pulse(self, time_s: float, source: str, label: str = "") -> None:
+        """A device's pulse at ``time_s`` (session clock; call on the loop): logged once the
+        frame after it is tracked, or after ``TRIGGER_WAIT_S`` without one."""
+        latest = self.pose_history.latest_s
+        if latest is not None and latest >= time_s:
+            self._log_trigger(time_s, source, label)
+            return
+        self._waiting_triggers.append((time_s, source, label))
+        if self.loop is not None:
+            self.loop.call_later(TRIGGER_WAIT_S, self._log_waiting_triggers, time_s)
+
+    def _log_waiting_triggers(self, up_to_s: float) -> None:
+        """Log the waiting triggers at or before ``up_to_s``, in order."""
+        due = [w for w in self._waiting_triggers if w[0] <= up_to_s]
+        if not due:
+            return
+        self._waiting_triggers = [w for w in self._waiting_triggers if w[0] > up_to_s]
+        for time_s, source, label in due:
+            self._log_trigger(time_s, source, label)
+
+    def _log_trigger(self, time_s: float, source: str, label: str) -> None:
+        try:
+            self.log_pulse(label[:MAX_PULSE_LABEL_CHARS], source=source, time_s=time_s)
+        except Exception as e:  # a device's pulse never ends the loop's callback silently
+            self.errors.append(f"{source} pulse at {time_s:.3f} s not logged: {e!r}")
 
     # ---- registration -------------------------------------------------------------------
     def _tool_in_head(self) -> np.ndarray:
@@ -754,6 +820,7 @@ class NavApp:
             "pulses": len(self.pulses),
             "recording": self.recording_json(),
             "devices": {} if self.devices is None else self.devices.status(),
+            "lab": {} if self.lab is None else self.lab.status(),
             "calibration": self.calibration.to_json(),
             "latency": self.latency.summary(),
             "loop_lag_ms": self.loop_lag.summary(),
