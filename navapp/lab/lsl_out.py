@@ -23,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import os
 import socket
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
@@ -127,17 +128,25 @@ def pulse_marker(ev: StimulationEvent, seq: int) -> str:
     )
 
 
+def source_id(name: str, session: str) -> str:
+    """The stream's unique id: its name, this host and the session (a restarted navapp in
+    the same session folder is the same source, which lets LabRecorder pick it up again)."""
+    return f"{name}@{socket.gethostname()}/{session}"
+
+
 def stream_info(
-    name: str, kind: str, channels: Sequence[tuple[str, str, str, str]] | None, fmt: str
+    name: str,
+    kind: str,
+    channels: Sequence[tuple[str, str, str, str]] | None,
+    fmt: str,
+    session: str,
 ):
     """A ``pylsl.StreamInfo`` at an irregular rate (tracking skips frame sets when it falls
     behind), with its channels described; ``channels`` None: one string channel."""
     import pylsl
 
     count = 1 if channels is None else len(channels)
-    info = pylsl.StreamInfo(
-        name, kind, count, pylsl.IRREGULAR_RATE, fmt, f"{name}@{socket.gethostname()}"
-    )
+    info = pylsl.StreamInfo(name, kind, count, pylsl.IRREGULAR_RATE, fmt, source_id(name, session))
     desc = info.desc()
     desc.append_child_value("manufacturer", "navapp")
     if channels is not None:
@@ -194,13 +203,20 @@ class LslOutlets:
     def __init__(self, app: NavApp) -> None:
         self.app = app
         report = app.errors.append
+        folder = app.session.folder
+        self.session = folder.name if folder is not None else f"pid{os.getpid()}"
+        session = self.session
         self.poses = Outlet(
-            POSES, lambda: stream_info(POSES, "MoCap", POSE_CHANNELS, "float32"), report
+            POSES, lambda: stream_info(POSES, "MoCap", POSE_CHANNELS, "float32", session), report
         )
         self.stimulation = Outlet(
-            STIMULATION, lambda: stream_info(STIMULATION, "TMS", STIM_CHANNELS, "float32"), report
+            STIMULATION,
+            lambda: stream_info(STIMULATION, "TMS", STIM_CHANNELS, "float32", session),
+            report,
         )
-        self.pulses = Outlet(PULSES, lambda: stream_info(PULSES, "Markers", None, "string"), report)
+        self.pulses = Outlet(
+            PULSES, lambda: stream_info(PULSES, "Markers", None, "string", session), report
+        )
         self._sent_pulses = len(app.pulses)  # a restored session's pulses are not news
         self._task: asyncio.Task | None = None
 

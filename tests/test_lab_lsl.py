@@ -1,0 +1,179 @@
+"""Lab Streaming Layer in and out (navapp/lab/lsl_in.py, lsl_out.py), with real liblsl
+streams on this machine: a marker outlet of the test fires pulses, which are logged with
+the coil pose interpolated at the markers' times; navapp's own outlets are found by
+``resolve_byprop`` and read back with an inlet. Rates are counted from the samples'
+own timestamps (capture times), never from how long the test took."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import uuid
+
+import numpy as np
+import pylsl
+import pytest
+from test_lab_serial import QuietSource, moving_coil
+from test_session import StillSource
+
+from navapp.anatomy import Anatomy
+from navapp.clock import SessionClock
+from navapp.config import rig_from_dict
+from navapp.frames import FrameSet
+from navapp.geometry import make_T, so3_exp
+from navapp.lab import Lab, LabOptions
+from navapp.lab.lsl_in import session_to_lsl_s
+from navapp.lab.lsl_out import POSE_CHANNELS, STIM_CHANNELS
+from navapp.server.service.app import NavApp
+from navapp.server.service.loop_thread import AppThread, wait_until
+
+
+@pytest.fixture(scope="module")
+def template() -> Anatomy:
+    return Anatomy.load_template()
+
+
+def run_app(source, template, tmp_path, options: LabOptions, clock: SessionClock):
+    async def main():
+        app = NavApp(source, template, session_dir=tmp_path, clock=clock)
+        await app.start()
+        Lab(app, options).start()
+        return app
+
+    th = AppThread(main)
+    return th, th.start()
+
+
+def stop_app(th: AppThread, app: NavApp) -> None:
+    th.call(app.lab.close)
+    th.call(app.stop)
+    th.stop()
+
+
+def test_lsl_markers_are_pulses_with_the_pose_at_their_own_time(template, tmp_path, rig_dict):
+    name = f"test-stimulator-{uuid.uuid4().hex[:8]}"
+    info = pylsl.StreamInfo(name, "Markers", 1, pylsl.IRREGULAR_RATE, "string", name)
+    outlet = pylsl.StreamOutlet(info)
+    clock = SessionClock()
+    th, app = run_app(
+        QuietSource(rig_from_dict(rig_dict)), template, tmp_path, LabOptions(lsl_marker=name), clock
+    )
+    try:
+        t0 = th.call(clock.now_s)
+        for s in moving_coil(t0):  # the coil of the last second, frame by frame
+            th.call(app.remember_pose, s)
+        (trig,) = app.lab.triggers
+        assert wait_until(lambda: trig.state == "connected", 10.0), trig.status()
+        at = (t0 + 0.1234, t0 + 0.5, t0 + 0.8765)
+        for i, t in enumerate(at):
+            outlet.push_sample([f"pulse {i}"], session_to_lsl_s(t, clock))
+        outlet.push_sample(["late"], session_to_lsl_s(t0 + 60.0, clock))  # no frame then
+        assert wait_until(lambda: len(app.pulses) == 4, 10.0), app.pulses
+        for ev, t in zip(app.pulses, at, strict=False):
+            assert ev.source == "lsl" and ev.label.startswith("pulse ")
+            assert ev.trigger_time_s == ev.time_s == pytest.approx(t, abs=1e-3)
+            s = ev.time_s - t0  # the scripted motion at the pulse's own time
+            expected = make_T(so3_exp([0, 0, 0.5 * s]), [0.2 * s, 0, 0.05])
+            assert np.allclose(ev.T_head_coil, expected, atol=1e-9)
+            assert ev.stim is not None  # the stimulation point of that pose
+        late = app.pulses[3]
+        assert late.label == "late" and late.T_head_coil is None and late.stim is None
+    finally:
+        stop_app(th, app)
+
+
+def test_a_marker_stream_that_goes_away_is_lost_and_found_again(template, tmp_path, rig_dict):
+    name = f"test-stimulator-{uuid.uuid4().hex[:8]}"
+    info = pylsl.StreamInfo(name, "Markers", 1, pylsl.IRREGULAR_RATE, "string", name)
+    outlet = pylsl.StreamOutlet(info)
+    clock = SessionClock()
+    th, app = run_app(
+        QuietSource(rig_from_dict(rig_dict)), template, tmp_path, LabOptions(lsl_marker=name), clock
+    )
+    try:
+        (trig,) = app.lab.triggers
+        assert wait_until(lambda: trig.state == "connected", 10.0)
+        del outlet  # the stimulator software quits
+        assert wait_until(lambda: trig.state == "lost", 15.0), trig.status()
+        outlet = pylsl.StreamOutlet(info)
+        assert wait_until(lambda: trig.state == "connected", 15.0), trig.status()
+        outlet.push_sample(["again"], pylsl.local_clock())
+        assert wait_until(lambda: len(app.pulses) == 1, 10.0)
+        assert app.pulses[0].label == "again" and app.pulses[0].T_head_coil is None
+        assert th.call(app.status_json)["lab"]["triggers"][0]["pulses"] == 1
+    finally:
+        stop_app(th, app)
+
+
+class PacedSource(StillSource):
+    """Frame sets without images (nothing is tracked: NaN samples), 30 a second of capture
+    time, each released only once the last was tracked: none is dropped however slow the
+    machine, so the stream must carry exactly one sample per frame set."""
+
+    def __init__(self, rig, clock: SessionClock, frames: int) -> None:
+        super().__init__(rig)
+        self.clock, self.n, self.app = clock, frames, None
+
+    async def frames(self):
+        t0 = self.clock.now_s()
+        for i in range(self.n):
+            while self.app is None or self.app.frames_tracked < i:
+                await asyncio.sleep(0.005)
+            yield FrameSet(i, t0 + i / 30, {})
+        await asyncio.Event().wait()
+
+
+def resolve(name: str, session: str) -> pylsl.StreamInfo:
+    """navapp's stream of this test's session (other navapps may run on the machine)."""
+    found = pylsl.resolve_bypred(f"name='{name}' and contains(source_id,'{session}')", 1, 10.0)
+    assert len(found) == 1, found
+    return found[0]
+
+
+def channels(inlet: pylsl.StreamInlet) -> list[tuple[str, str, str, str]]:
+    ch = inlet.info(timeout=5.0).desc().child("channels").child("channel")
+    out = []
+    while not ch.empty():
+        out.append(tuple(ch.child_value(k) for k in ("label", "unit", "type", "object")))
+        ch = ch.next_sibling()
+    return out
+
+
+def test_navapps_outlets_carry_every_tracked_frame_and_every_pulse(tmp_path, template, rig_dict):
+    clock = SessionClock()
+    source = PacedSource(rig_from_dict(rig_dict), clock, frames=90)
+    th, app = run_app(source, template, tmp_path, LabOptions(lsl_out=True), clock)
+    try:
+        session = tmp_path.name
+        poses = pylsl.StreamInlet(resolve("navapp-poses", session), max_buflen=10)
+        stim = pylsl.StreamInlet(resolve("navapp-stimulation", session), max_buflen=10)
+        pulses = pylsl.StreamInlet(resolve("navapp-pulses", session), max_buflen=10)
+        for inlet in (poses, stim, pulses):
+            inlet.open_stream(timeout=5.0)
+        assert channels(poses) == list(POSE_CHANNELS) and len(POSE_CHANNELS) == 14
+        assert channels(stim) == list(STIM_CHANNELS) and len(STIM_CHANNELS) == 12
+        assert poses.info().type() == "MoCap" and pulses.info().type() == "Markers"
+        source.app = app  # frames flow from now on: the inlets see every one
+        samples, stamps = poses.pull_chunk(timeout=0.0, max_samples=0)
+        while len(stamps) < 90:
+            more, ts = poses.pull_chunk(timeout=2.0)
+            assert ts, f"stream stopped after {len(stamps)} samples"
+            samples += more
+            stamps += ts
+        assert len(stamps) == 90 and app.frames_tracked == 90
+        per_s = (len(stamps) - 1) / (stamps[-1] - stamps[0])  # on the capture times
+        assert per_s == pytest.approx(30.0, rel=1e-3) and per_s >= 25
+        assert all(math.isnan(v) for row in samples for v in row)  # nothing was tracked
+        s, _ = stim.pull_sample(timeout=5.0)
+        assert len(s) == 12 and math.isnan(s[0]) and s[-1] == 0.0
+        ev = th.call(app.log_pulse, "by hand")
+        marker, t_marker = pulses.pull_sample(timeout=5.0)
+        got = json.loads(marker[0])
+        assert got["source"] == "manual" and got["label"] == "by hand" and got["seq"] == 1
+        assert got["tracked"] is False and got["stim_point_mri_mm"] is None
+        assert t_marker == pytest.approx(session_to_lsl_s(ev.time_s, clock), abs=1e-3)
+        status = th.call(app.status_json)["lab"]["outlets"]
+        assert status["navapp-poses"] == {"on": True, "samples": 90, "error": None}
+    finally:
+        stop_app(th, app)
