@@ -104,6 +104,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         allow_hosts=tuple(args.allow_host),
         igtl_host=args.igtl_host,
         session_dir=args.session,
+        lab=lab_options(args),
     )
 
 
@@ -119,6 +120,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         igtl_port=args.igtl_port,
         allow_hosts=tuple(args.allow_host),
         igtl_host=args.igtl_host,
+        lab=lab_options(args),
     )
 
 
@@ -155,6 +157,54 @@ def _add_serve_options(p: argparse.ArgumentParser) -> None:
         help="interface for OpenIGTLink, which has no authentication (default: --host on "
         "loopback, else 127.0.0.1: only this machine)",
     )
+
+
+def _add_lab_options(p: argparse.ArgumentParser) -> None:
+    """In the lab (README): pulses from the stimulator, LSL streams out."""
+    p.add_argument(
+        "--trigger-serial",
+        metavar="PORT",
+        help="serial port of a trigger box on the stimulator's trigger-out (/dev/ttyACM0, COM3): "
+        "each pulse is logged with the coil pose at its time",
+    )
+    p.add_argument("--trigger-baud", type=int, default=115200, help="its baud rate (115200)")
+    p.add_argument(
+        "--trigger-byte",
+        default="any",
+        help="what is a pulse: any (every byte), line (every line, its text the label), "
+        "one character (T) or a byte value (0x01)",
+    )
+    p.add_argument(
+        "--trigger-latency-ms",
+        type=float,
+        default=0.0,
+        help="the box's delay from the pulse to its byte, subtracted from the arrival time",
+    )
+    p.add_argument(
+        "--trigger-lsl",
+        metavar="NAME",
+        help="an LSL marker stream (its name or type) whose markers are pulses",
+    )
+    p.add_argument(
+        "--lsl-out",
+        action="store_true",
+        help="publish navapp-poses, navapp-stimulation and navapp-pulses on LSL",
+    )
+
+
+def lab_options(args: argparse.Namespace):
+    """``LabOptions`` of the command line (bad values: one line naming the option)."""
+    from navapp.lab import LabOptions, SerialSettings, parse_trigger_byte
+
+    serial = None
+    if args.trigger_serial:
+        serial = SerialSettings(
+            args.trigger_serial,
+            args.trigger_baud,
+            parse_trigger_byte(args.trigger_byte),
+            args.trigger_latency_ms / 1000.0,
+        )
+    return LabOptions(serial, args.trigger_lsl, args.lsl_out)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -226,6 +276,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="session folder: journal of targets, registration and pulses; restored when "
         "it exists (default: a fresh temporary folder)",
     )
+    _add_lab_options(d)
     d.set_defaults(func=_cmd_demo)
 
     r = sub.add_parser("run", help="run the system on the cameras of a site configuration")
@@ -235,6 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="site.toml: rig, cameras, session, registration, devices (docs/site.example.toml)",
     )
     _add_serve_options(r)
+    _add_lab_options(r)
     r.set_defaults(func=_cmd_run)
 
     x = sub.add_parser(

@@ -93,7 +93,10 @@ const navapp = {
     const lost = Object.values(l.msg.cameras).some((c) => c === "no frame");
     const m = l.msg, seen = m.frames_tracked + (m.frames_dropped || 0);
     const dropping = seen > 0 && (100 * (m.frames_dropped || 0)) / seen > navapp.DROPS_WARN_SHARE;
-    navapp.sayParts([cams, bodies, navapp.rateText(m), `${m.frames_tracked} tracked · frame ${m.frame}`], lost || dropping);
+    // The stimulator's trigger inputs: a lost one means pulses are not being logged.
+    const triggers = (m.triggers || []).map((t) => `trigger ${t.source} ${t.where}: ${t.state === "connected" ? "ok" : `⚠ ${t.state}`}`);
+    const triggerLost = (m.triggers || []).some((t) => t.state !== "connected");
+    navapp.sayParts([cams, bodies, ...triggers, navapp.rateText(m), `${m.frames_tracked} tracked · frame ${m.frame}`], lost || dropping || triggerLost);
   },
   async cameraPicker(select, onChange) {
     const st = await navapp.json("/api/status");

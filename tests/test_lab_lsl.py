@@ -177,3 +177,60 @@ def test_navapps_outlets_carry_every_tracked_frame_and_every_pulse(tmp_path, tem
         assert status["navapp-poses"] == {"on": True, "samples": 90, "error": None}
     finally:
         stop_app(th, app)
+
+
+@pytest.mark.slow
+def test_the_demos_streams_carry_what_it_tracked(tmp_path) -> None:
+    """The simulated rig, tracked: each pose and stimulation sample is its frame's state."""
+    from navapp.server.launch import demo_app
+
+    states: dict[float, object] = {}
+
+    async def main():
+        app = demo_app(image_scale=1 / 3, loop_s=1.0, session_dir=tmp_path)
+        await app.start()
+        Lab(app, LabOptions(lsl_out=True)).start()
+
+        async def record() -> None:
+            box = app.states.subscribe()
+            while True:
+                st = await box.get()
+                states[st.timestamp_s] = st
+
+        app.spawn(record(), "record")
+        return app
+
+    th = AppThread(main)
+    app = th.start(timeout_s=60)
+    try:
+        src = app.source
+        assert src.wait_frames(src.frames_total, 300)  # rendering is slow on a busy machine
+        assert wait_until(lambda: app.frames_tracked > 10, 60)
+        poses = pylsl.StreamInlet(resolve("navapp-poses", tmp_path.name))
+        stim = pylsl.StreamInlet(resolve("navapp-stimulation", tmp_path.name))
+        for inlet in (poses, stim):
+            inlet.open_stream(timeout=5.0)
+        got: list[tuple[list, list, float]] = []
+        while len(got) < 60:
+            p, tp = poses.pull_sample(timeout=5.0)
+            s, ts = stim.pull_sample(timeout=5.0)
+            assert tp is not None and tp == ts, "both streams carry every frame, in step"
+            got.append((p, s, tp))
+        offset = th.call(lambda: pylsl.local_clock() - app.clock.now_s())
+        matched = 0
+        for p, s, t_lsl in got:
+            t = t_lsl - offset
+            near = min(states, key=lambda k: abs(k - t))
+            if abs(near - t) > 1e-4:
+                continue  # a state the test's own subscriber skipped
+            st = states[near]
+            matched += 1
+            for T, xyz in ((st.T_world_head, p[:3]), (st.T_head_coil, p[7:10])):
+                want = [math.nan] * 3 if T is None else 1000 * T[:3, 3]
+                assert np.allclose(xyz, want, atol=0.01, equal_nan=True)
+            want = [math.nan] * 3 if st.stim is None else 1000 * st.stim.point_head
+            assert np.allclose(s[:3], want, atol=0.01, equal_nan=True)
+            assert s[-1] == float(st.on_target)
+        assert matched >= 30
+    finally:
+        stop_app(th, app)

@@ -135,9 +135,9 @@ def test_bad_trigger_options_name_the_option() -> None:
     with pytest.raises(TriggerError, match="--trigger-byte: expected any, line"):
         parse_trigger_byte("pulse")
     with pytest.raises(TriggerError, match="--trigger-baud"):
-        SerialTrigger(SerialSettings("/dev/null", 0), Pulses())
+        SerialSettings("/dev/null", 0)
     with pytest.raises(TriggerError, match=r"--trigger-latency-ms: expected 0\.\.1000, got 1500"):
-        SerialTrigger(SerialSettings("/dev/null", latency_s=1.5), Pulses())
+        SerialSettings("/dev/null", latency_s=1.5)
 
 
 class QuietSource(StillSource):
@@ -205,3 +205,30 @@ def test_serial_pulses_are_logged_with_the_pose_at_their_time(pty, tmp_path, rig
         th.call(app.lab.close)
         th.call(app.stop)
         th.stop()
+
+
+def test_a_port_that_is_not_there_is_lost_and_the_service_runs_on(tmp_path) -> None:
+    trig = SerialTrigger(SerialSettings(str(tmp_path / "ttyNONE")), Pulses())
+    trig.start()
+    try:
+        assert wait_until(lambda: trig.state == "lost", 10.0)
+        assert "ttyNONE" in trig.status()["error"]
+    finally:
+        trig.close()
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--trigger-serial", "/dev/ttyACM0", "--trigger-byte", "300"], "a byte is 0..255"),
+        (["--trigger-serial", "/dev/ttyACM0", "--trigger-baud", "0"], "--trigger-baud"),
+        (["--trigger-lsl", "it's"], "--trigger-lsl: expected a stream name or type"),
+    ],
+)
+def test_bad_lab_options_on_the_command_line_are_one_line(argv, message, capsys) -> None:
+    """Refused before the rig or the renderer start: exit status 2, the option named."""
+    from navapp.cli import main
+
+    assert main(["run", "--config", "/nonexistent/site.toml", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and message in err and "\n" not in err

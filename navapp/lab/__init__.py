@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from navapp.lab.lsl_in import LslMarkerTrigger
+from navapp.lab.lsl_in import LslMarkerTrigger, checked_stream_name
 from navapp.lab.triggers import (
     SerialSettings,
     SerialTrigger,
@@ -43,6 +43,10 @@ class LabOptions:
     serial: SerialSettings | None = None
     lsl_marker: str | None = None  # stream name or type
     lsl_out: bool = False
+
+    def __post_init__(self) -> None:
+        if self.lsl_marker is not None:
+            checked_stream_name(self.lsl_marker)
 
     @property
     def any(self) -> bool:

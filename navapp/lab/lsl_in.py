@@ -30,6 +30,15 @@ def session_to_lsl_s(t_s: float, clock: SessionClock) -> float:
     return t_s + (pylsl.local_clock() - clock.now_s())
 
 
+def checked_stream_name(stream: str) -> str:
+    """``stream`` if it can go into liblsl's query, else a ``TriggerError``."""
+    if not stream or any(c in stream for c in "'\"[]"):
+        raise TriggerError(
+            f"--trigger-lsl: expected a stream name or type without quotes, got {stream!r:.40}"
+        )
+    return stream
+
+
 class LslMarkerTrigger(TriggerInput):
     """Pulses from the markers of the LSL stream named (or of the type) ``stream``."""
 
@@ -38,11 +47,7 @@ class LslMarkerTrigger(TriggerInput):
     def __init__(
         self, stream: str, on_pulse: PulseCallback, clock: SessionClock = SESSION_CLOCK
     ) -> None:
-        if not stream or any(c in stream for c in "'\"[]"):
-            raise TriggerError(
-                f"--trigger-lsl: expected a stream name or type without quotes, got {stream!r:.40}"
-            )
-        self.stream = stream
+        self.stream = checked_stream_name(stream)
         self._inlet = None
         super().__init__(on_pulse, clock)
 

@@ -128,6 +128,14 @@ class SerialSettings:
     match: int | str | None = None  # None: every byte; an int: that byte; "line": a line
     latency_s: float = 0.0  # the device's own delay from the pulse to its byte
 
+    def __post_init__(self) -> None:
+        if self.baud <= 0:
+            raise TriggerError(f"--trigger-baud: expected a positive rate, got {self.baud}")
+        if not 0.0 <= self.latency_s < 1.0:
+            raise TriggerError(
+                f"--trigger-latency-ms: expected 0..1000, got {1000 * self.latency_s:g}"
+            )
+
 
 class SerialTrigger(TriggerInput):
     """Pulses from bytes on a serial port (pyserial)."""
@@ -137,12 +145,6 @@ class SerialTrigger(TriggerInput):
     def __init__(
         self, settings: SerialSettings, on_pulse: PulseCallback, clock: SessionClock = SESSION_CLOCK
     ) -> None:
-        if settings.baud <= 0:
-            raise TriggerError(f"--trigger-baud: expected a positive rate, got {settings.baud}")
-        if not 0.0 <= settings.latency_s < 1.0:
-            raise TriggerError(
-                f"--trigger-latency-ms: expected 0..1000, got {1000 * settings.latency_s:g}"
-            )
         self.settings = settings
         self._port = None
         self._line = bytearray()

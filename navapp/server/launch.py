@@ -14,6 +14,7 @@ import numpy as np
 
 from navapp.anatomy import Anatomy
 from navapp.geometry import transform_points
+from navapp.lab import Lab, LabOptions
 from navapp.netaddr import is_loopback
 from navapp.server.service.app import NavApp
 from navapp.server.web.server import Server, new_token, self_signed_context
@@ -92,10 +93,14 @@ def target_from_coil_pose(
     return Target(name, point, entry, axis, handle, normal, "coil pose")
 
 
-async def serve_forever(server: Server, banner: str, streams: StreamHub | None = None) -> None:
+async def serve_forever(
+    server: Server, banner: str, streams: StreamHub | None = None, lab: Lab | None = None
+) -> None:
     await server.start()
     if streams is not None:
         await streams.start()
+    if lab is not None:
+        lab.start()
     print(banner)
     for problem in server.app.session.state.problems:  # a damaged journal, said once
         print(f"navapp: session: {problem}", file=sys.stderr, flush=True)
@@ -105,6 +110,8 @@ async def serve_forever(server: Server, banner: str, streams: StreamHub | None =
     print(f"navapp: open {server.url}", flush=True)
     for line in streams.banner() if streams is not None else []:
         print(line, flush=True)
+    for line in lab.banner() if lab is not None else []:
+        print(line, flush=True)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -113,6 +120,8 @@ async def serve_forever(server: Server, banner: str, streams: StreamHub | None =
     try:
         await stop.wait()
     finally:
+        if lab is not None:
+            lab.close()
         if streams is not None:
             await streams.close()
         await server.close()
@@ -149,6 +158,7 @@ def run_demo(
     igtl_port: int | None = None,
     allow_hosts: tuple[str, ...] = (),
     igtl_host: str | None = None,
+    lab: LabOptions | None = None,
     **kw: Any,
 ) -> int:
     app = demo_app(**kw)
@@ -156,8 +166,20 @@ def run_demo(
     streams = StreamHub.for_server(server, unity_port, igtl_port, igtl_host)
     cams = ", ".join(f"{c.name} {c.width}x{c.height}" for c in app.rig.cameras)
     banner = f"navapp demo: simulated rig ({cams}) at {app.source.fps:.0f} fps"
-    asyncio.run(serve_forever(server, banner, streams))
+    asyncio.run(serve_forever(server, banner, streams, _lab(app, lab)))
     return 0
+
+
+def _lab(app: NavApp, options: LabOptions | None) -> Lab | None:
+    """The trigger inputs and LSL outlets asked for, or None (options checked here, before
+    the server starts)."""
+    if options is None or not options.any:
+        return None
+    try:
+        return Lab(app, options)
+    except BaseException:
+        app.source.close()  # the demo's renderer too
+        raise
 
 
 _REQUIRED = object()
@@ -263,6 +285,7 @@ def run_site(
     igtl_port: int | None = None,
     allow_hosts: tuple[str, ...] = (),
     igtl_host: str | None = None,
+    lab: LabOptions | None = None,
 ) -> int:
     from navapp.calibration.intrinsics import CalibrationError, load_intrinsics
     from navapp.cameras.webcam import WebcamSource
@@ -295,5 +318,5 @@ def run_site(
     server = make_server(app, host, port, tls, config.parent / ".navapp", devices, allow_hosts)
     streams = StreamHub.for_server(server, unity_port, igtl_port, igtl_host)
     banner = f"navapp run: {len(specs)} webcams from {config}"
-    asyncio.run(serve_forever(server, banner, streams))
+    asyncio.run(serve_forever(server, banner, streams, _lab(app, lab)))
     return 0

@@ -33,6 +33,7 @@ def state_message(app: NavApp, st: NavState) -> dict:
         "frames_tracked": app.frames_tracked,
         "frames_dropped": app.frames.dropped,  # captured, overwritten before tracking
         "tracking_hz": round(app.tracking_rate.hz(app.clock.now_s()), 2),
+        "triggers": [] if app.lab is None else app.lab.status()["triggers"],
         "sent_unix": app.clock.now_unix(),
     }
 
