@@ -10,6 +10,7 @@ import asyncio
 import json
 import math
 import uuid
+from dataclasses import dataclass
 
 import numpy as np
 import pylsl
@@ -51,59 +52,65 @@ def stop_app(th: AppThread, app: NavApp) -> None:
     th.stop()
 
 
-def test_lsl_markers_are_pulses_with_the_pose_at_their_own_time(template, tmp_path, rig_dict):
-    name = f"test-stimulator-{uuid.uuid4().hex[:8]}"
-    info = pylsl.StreamInfo(name, "Markers", 1, pylsl.IRREGULAR_RATE, "string", name)
-    outlet = pylsl.StreamOutlet(info)
-    clock = SessionClock()
-    th, app = run_app(
-        QuietSource(rig_from_dict(rig_dict)), template, tmp_path, LabOptions(lsl_marker=name), clock
-    )
-    try:
-        t0 = th.call(clock.now_s)
-        for s in moving_coil(t0):  # the coil of the last second, frame by frame
-            th.call(app.remember_pose, s)
-        (trig,) = app.lab.triggers
-        assert wait_until(lambda: trig.state == "connected", 10.0), trig.status()
-        at = (t0 + 0.1234, t0 + 0.5, t0 + 0.8765)
-        for i, t in enumerate(at):
-            outlet.push_sample([f"pulse {i}"], session_to_lsl_s(t, clock))
-        outlet.push_sample(["late"], session_to_lsl_s(t0 + 60.0, clock))  # no frame then
-        assert wait_until(lambda: len(app.pulses) == 4, 10.0), app.pulses
-        for ev, t in zip(app.pulses, at, strict=False):
-            assert ev.source == "lsl" and ev.label.startswith("pulse ")
-            assert ev.trigger_time_s == ev.time_s == pytest.approx(t, abs=1e-3)
-            s = ev.time_s - t0  # the scripted motion at the pulse's own time
-            expected = make_T(so3_exp([0, 0, 0.5 * s]), [0.2 * s, 0, 0.05])
-            assert np.allclose(ev.T_head_coil, expected, atol=1e-9)
-            assert ev.stim is not None  # the stimulation point of that pose
-        late = app.pulses[3]
-        assert late.label == "late" and late.T_head_coil is None and late.stim is None
-    finally:
-        stop_app(th, app)
+@dataclass
+class Stimulator:
+    """The test's marker outlet (a stimulator's software) and the app reading it."""
+
+    info: pylsl.StreamInfo
+    outlet: pylsl.StreamOutlet | None
+    clock: SessionClock
+    th: AppThread | None = None
+    app: NavApp | None = None
 
 
-def test_a_marker_stream_that_goes_away_is_lost_and_found_again(template, tmp_path, rig_dict):
-    name = f"test-stimulator-{uuid.uuid4().hex[:8]}"
+@pytest.fixture
+def stimulator(template, tmp_path, rig_dict):
+    name = f"test-stimulator-{uuid.uuid4().hex[:8]}"  # not another test's, nor machine's
     info = pylsl.StreamInfo(name, "Markers", 1, pylsl.IRREGULAR_RATE, "string", name)
-    outlet = pylsl.StreamOutlet(info)
     clock = SessionClock()
-    th, app = run_app(
-        QuietSource(rig_from_dict(rig_dict)), template, tmp_path, LabOptions(lsl_marker=name), clock
-    )
-    try:
-        (trig,) = app.lab.triggers
-        assert wait_until(lambda: trig.state == "connected", 10.0)
-        del outlet  # the stimulator software quits
-        assert wait_until(lambda: trig.state == "lost", 15.0), trig.status()
-        outlet = pylsl.StreamOutlet(info)
-        assert wait_until(lambda: trig.state == "connected", 15.0), trig.status()
-        outlet.push_sample(["again"], pylsl.local_clock())
-        assert wait_until(lambda: len(app.pulses) == 1, 10.0)
-        assert app.pulses[0].label == "again" and app.pulses[0].T_head_coil is None
-        assert th.call(app.status_json)["lab"]["triggers"][0]["pulses"] == 1
-    finally:
-        stop_app(th, app)
+    # The outlet is held only here: a test that drops it withdraws the stream.
+    stim = Stimulator(info, pylsl.StreamOutlet(info), clock)
+    source = QuietSource(rig_from_dict(rig_dict))
+    stim.th, stim.app = run_app(source, template, tmp_path, LabOptions(lsl_marker=name), clock)
+    yield stim
+    stop_app(stim.th, stim.app)
+
+
+def test_lsl_markers_are_pulses_with_the_pose_at_their_own_time(stimulator) -> None:
+    th, app, clock, outlet = stimulator.th, stimulator.app, stimulator.clock, stimulator.outlet
+    t0 = th.call(clock.now_s)
+    for s in moving_coil(t0):  # the coil of the last second, frame by frame
+        th.call(app.remember_pose, s)
+    (trig,) = app.lab.triggers
+    assert wait_until(lambda: trig.state == "connected", 10.0), trig.status()
+    at = (t0 + 0.1234, t0 + 0.5, t0 + 0.8765)
+    for i, t in enumerate(at):
+        outlet.push_sample([f"pulse {i}"], session_to_lsl_s(t, clock))
+    outlet.push_sample(["late"], session_to_lsl_s(t0 + 60.0, clock))  # no frame then
+    assert wait_until(lambda: len(app.pulses) == 4, 10.0), app.pulses
+    for ev, t in zip(app.pulses, at, strict=False):
+        assert ev.source == "lsl" and ev.label.startswith("pulse ")
+        assert ev.trigger_time_s == ev.time_s == pytest.approx(t, abs=1e-3)
+        s = ev.time_s - t0  # the scripted motion at the pulse's own time
+        expected = make_T(so3_exp([0, 0, 0.5 * s]), [0.2 * s, 0, 0.05])
+        assert np.allclose(ev.T_head_coil, expected, atol=1e-9)
+        assert ev.stim is not None  # the stimulation point of that pose
+    late = app.pulses[3]
+    assert late.label == "late" and late.T_head_coil is None and late.stim is None
+
+
+def test_a_marker_stream_that_goes_away_is_lost_and_found_again(stimulator) -> None:
+    th, app = stimulator.th, stimulator.app
+    (trig,) = app.lab.triggers
+    assert wait_until(lambda: trig.state == "connected", 10.0)
+    stimulator.outlet = None  # the stimulator software quits
+    assert wait_until(lambda: trig.state == "lost", 15.0), trig.status()
+    outlet = pylsl.StreamOutlet(stimulator.info)
+    assert wait_until(lambda: trig.state == "connected", 15.0), trig.status()
+    outlet.push_sample(["again"], pylsl.local_clock())
+    assert wait_until(lambda: len(app.pulses) == 1, 10.0)
+    assert app.pulses[0].label == "again" and app.pulses[0].T_head_coil is None
+    assert th.call(app.status_json)["lab"]["triggers"][0]["pulses"] == 1
 
 
 class PacedSource(StillSource):

@@ -84,13 +84,8 @@ class TriggerInput(ABC):
         self._disconnect()
 
     def status(self) -> dict:
-        return {
-            "source": self.source,
-            "where": self.where,
-            "state": self.state,
-            "error": self.error,
-            "pulses": self.pulses,
-        }
+        keys = ("source", "where", "state", "error", "pulses")
+        return {k: getattr(self, k) for k in keys}
 
     def _pulse(self, time_s: float, label: str = "") -> None:
         self.pulses += 1
