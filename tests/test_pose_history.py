@@ -40,12 +40,13 @@ def test_constant_motion_is_recovered_between_two_frames(w0, p0, w, v, s) -> Non
 
 @settings(max_examples=40)
 @given(rotvec, vec3, rotvec, vec3, unit)
-def test_the_rotation_moves_along_the_shorter_arc_monotonically(w0, p0, w, v, s) -> None:
+def test_the_rotation_turns_at_a_constant_rate_along_the_shorter_arc(w0, p0, w, v, s) -> None:
     a = PoseSample(0.0, make_T(so3_exp(w0), p0), None)
     b = PoseSample(1.0, make_T(so3_exp(w0) @ so3_exp(w), p0 + v), None)
     mid = interpolate_pose(a, b, s).T_head_coil[:3, :3]
     whole = rotation_angle_rad(so3_exp(w))
-    assert rotation_angle_rad(so3_exp(w0).T @ mid) == pytest.approx(s * whole, abs=1e-9)
+    # abs 1e-6: the angle from a trace (arccos near 1) is only that precise near zero
+    assert rotation_angle_rad(so3_exp(w0).T @ mid) == pytest.approx(s * whole, abs=1e-6)
 
 
 def moving_history(n: int = 10, dt: float = 1 / 30) -> list[PoseSample]:
