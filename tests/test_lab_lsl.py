@@ -25,7 +25,7 @@ from navapp.frames import FrameSet
 from navapp.geometry import make_T, so3_exp
 from navapp.lab import Lab, LabOptions
 from navapp.lab.lsl_in import session_to_lsl_s
-from navapp.lab.lsl_out import POSE_CHANNELS, STIM_CHANNELS
+from navapp.lab.lsl_out import POSE_CHANNELS, STIM_CHANNELS, Outlet, source_id, stream_info
 from navapp.server.service.app import NavApp
 from navapp.server.service.loop_thread import AppThread, wait_until
 
@@ -133,8 +133,8 @@ class PacedSource(StillSource):
 
 def resolve(name: str, session: str) -> pylsl.StreamInfo:
     """navapp's stream of this test's session (other navapps may run on the machine)."""
-    found = pylsl.resolve_bypred(f"name='{name}' and contains(source_id,'{session}')", 1, 10.0)
-    assert len(found) == 1, found
+    found = pylsl.resolve_byprop("source_id", source_id(name, session), 1, 10.0)
+    assert len(found) == 1 and found[0].name() == name, found
     return found[0]
 
 
@@ -241,3 +241,25 @@ def test_the_demos_streams_carry_what_it_tracked(tmp_path) -> None:
         assert matched >= 30
     finally:
         stop_app(th, app)
+
+
+def test_an_outlet_that_fails_turns_off_alone_and_says_why() -> None:
+    """A sample liblsl refuses (the wrong channel count) stops that outlet, not the rest."""
+    errors: list[str] = []
+    session = f"test-{uuid.uuid4().hex[:8]}"
+    broken = Outlet(
+        "navapp-poses",
+        lambda: stream_info("navapp-poses", "MoCap", POSE_CHANNELS, "float32", session),
+        errors.append,
+    )
+    other = Outlet(
+        "navapp-pulses",
+        lambda: stream_info("navapp-pulses", "Markers", None, "string", session),
+        errors.append,
+    )
+    broken.push([1.0, 2.0], pylsl.local_clock())
+    broken.push([0.0] * 14, pylsl.local_clock())  # off: not sent, not counted
+    other.push(["{}"], pylsl.local_clock())
+    assert broken.status()["on"] is False and broken.status()["samples"] == 0
+    assert errors == [broken.status()["error"]] and "navapp-poses: outlet off" in errors[0]
+    assert other.status() == {"on": True, "samples": 1, "error": None}
