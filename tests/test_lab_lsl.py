@@ -217,12 +217,18 @@ def test_the_demos_streams_carry_what_it_tracked(tmp_path) -> None:
         stim = pylsl.StreamInlet(resolve("navapp-stimulation", tmp_path.name))
         for inlet in (poses, stim):
             inlet.open_stream(timeout=5.0)
-        got: list[tuple[list, list, float]] = []
-        while len(got) < 60:
-            p, tp = poses.pull_sample(timeout=5.0)
-            s, ts = stim.pull_sample(timeout=5.0)
-            assert tp is not None and tp == ts, "both streams carry every frame, in step"
-            got.append((p, s, tp))
+        pose_at: dict[float, list] = {}
+        stim_at: dict[float, list] = {}
+        while len(pose_at) < 60:
+            for inlet, into in ((poses, pose_at), (stim, stim_at)):
+                chunk, stamps = inlet.pull_chunk(timeout=2.0)
+                assert stamps, "a stream stopped"
+                into.update(zip(stamps, chunk, strict=True))
+        # Both streams carry every frame with the same stamp (the inlets opened apart).
+        later = [t for t in pose_at if t >= max(min(pose_at), min(stim_at))]
+        both = [t for t in later if t in stim_at]
+        assert len(both) >= len(later) - 2 >= 40  # the newest may not have arrived yet
+        got = [(pose_at[t], stim_at[t], t) for t in both]
         offset = th.call(lambda: pylsl.local_clock() - app.clock.now_s())
         matched = 0
         for p, s, t_lsl in got:
