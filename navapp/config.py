@@ -22,6 +22,7 @@ from navapp.jsonio import read_json
 SUPPORTED_FAMILIES = ("tag36h11",)
 DIST_LENGTHS = (0, 4, 5, 8, 12, 14)
 ORTHONORMAL_TOL = 1e-14  # |R R^T - I| below which a rotation is taken as exact
+MAX_ROW_TIME_S = 1e-3  # a 1080-row readout of over a second is no webcam: a unit mistake
 
 
 class RigError(UserError):
@@ -38,6 +39,9 @@ class CameraModel:
     K: np.ndarray  # (3, 3)
     dist: np.ndarray  # (n,), OpenCV order k1 k2 p1 p2 k3 ...
     T_world_cam: np.ndarray | None = None  # (4, 4)
+    # Rolling shutter: seconds between the exposures of consecutive image rows (row v is
+    # exposed v * row_time_s after row 0); 0 for a global shutter.
+    row_time_s: float = 0.0
 
     @property
     def fx(self) -> float:
@@ -172,7 +176,17 @@ def rig_from_dict(data: Any, source: str = "rig.json") -> Rig:
             raise RigError(f"{w}.dist: tilted-sensor terms (tauX, tauY) are not supported")
         T_raw = c.get("T_world_cam")
         T = None if T_raw is None else _rigid(T_raw, f"{w}.T_world_cam")
-        cameras.append(CameraModel(name, width, height, K, dist, T))
+        row_time = c.get("row_time_s", 0.0)
+        if (
+            isinstance(row_time, bool)
+            or not isinstance(row_time, (int, float))
+            or not 0.0 <= row_time <= MAX_ROW_TIME_S
+        ):
+            raise RigError(
+                f"{w}.row_time_s: expected seconds per image row (0..{MAX_ROW_TIME_S}), "
+                f"got {row_time!r}"
+            )
+        cameras.append(CameraModel(name, width, height, K, dist, T, float(row_time)))
     poses_known = [c.T_world_cam is not None for c in cameras]
     if any(poses_known) and not all(poses_known):
         raise RigError(f"{source}: cameras: T_world_cam must be given for all cameras or for none")
@@ -219,6 +233,7 @@ def rig_to_dict(rig: Rig) -> dict:
                 "K": c.K.tolist(),
                 "dist": c.dist.tolist(),
                 "T_world_cam": None if c.T_world_cam is None else c.T_world_cam.tolist(),
+                **({"row_time_s": c.row_time_s} if c.row_time_s else {}),
             }
             for c in rig.cameras
         ],

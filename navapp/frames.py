@@ -102,11 +102,22 @@ class FrameSet:
     """The cameras' frames matched into one set (same capture instant within a tolerance)."""
 
     index: int  # counts frame sets of this run
-    timestamp_s: float  # capture time (the earliest camera's)
+    timestamp_s: float  # capture time (the earliest camera's): the poses are for this instant
     frames: dict[str, CameraFrame]
     source_frame: int | None = None  # the simulator's frame number, for ground truth
+    # Each camera's own capture time when it is not carried by ``frames`` (a recording's
+    # t_<camera> columns); None: the frames' own timestamps.
+    camera_times_s: dict[str, float] | None = None
     _bgr: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def capture_times(self) -> dict[str, float]:
+        """Each camera's capture time (s, first image row): free-running webcams are up to
+        a frame period apart, which the fusion accounts for. A camera not listed was
+        captured at ``timestamp_s``."""
+        if self.camera_times_s is not None:
+            return dict(self.camera_times_s)
+        return {c: f.timestamp_s for c, f in self.frames.items() if f.ok}
 
     def image_name(self, camera: str) -> str:
         """What an error calls this camera's image (a recording names its file instead)."""

@@ -126,7 +126,8 @@ def iter_track(
         if on_warning:
             for msg in decoded.errors.values():
                 on_warning(msg)
-        yield pipeline.step(FrameSet(info.index, info.timestamp_s, {}), decoded=decoded)
+        fs = FrameSet(info.index, info.timestamp_s, {}, camera_times_s=info.camera_times_s)
+        yield pipeline.step(fs, decoded=decoded)
 
 
 def prepare_rig(rec_path: str | Path, detector: str = "apriltag") -> Rig:

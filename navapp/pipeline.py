@@ -218,7 +218,9 @@ class NavigationPipeline:
         if decoded is None:
             decoded = fs.decode(self.rig.cameras)
         t_decoded = time.perf_counter()
-        res = self.tracker.process(decoded.images, fs.index, fs.timestamp_s, decoded.errors)
+        res = self.tracker.process(
+            decoded.images, fs.index, fs.timestamp_s, decoded.errors, fs.capture_times()
+        )
         t_tracked = time.perf_counter()
         T_hc_raw, cov_raw = coil_in_head(res)
         nf = self.nav.update(T_hc_raw, cov_raw, fs.timestamp_s)

@@ -2,7 +2,12 @@
 
 The reader is forgiving where a session can still be tracked (a truncated
 ``frames.csv`` row, a missing or corrupt image: a warning that names the file,
-and the rest is used) and strict where nothing would make sense (no rig, no frames).
+and the rest is used) and strict where nothing would make sense (no rig, no frames)
+or where a wrong number would be used silently (a per-camera time that is not one).
+
+``frames.csv`` may carry each camera's own capture time (``t_<camera>`` columns after
+``frame,timestamp_s``, seconds on the same clock): free-running webcams are not
+simultaneous, and the fusion propagates each camera's views to ``timestamp_s``.
 """
 
 from __future__ import annotations
@@ -20,6 +25,10 @@ from navapp.errors import UserError
 from navapp.frames import FrameError, decode_gray
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png")
+CAMERA_TIME_PREFIX = "t_"  # frames.csv column t_<camera>: that camera's capture time (s)
+# A camera's time this far from its frame set's is no capture time of that set (a unit or
+# clock mistake); frame sets are matched within a frame period or two.
+MAX_CAMERA_OFFSET_S = 0.5
 
 
 class RecordingError(UserError):
@@ -30,6 +39,9 @@ class RecordingError(UserError):
 class FrameInfo:
     index: int
     timestamp_s: float
+    # t_<camera> columns of this row: each camera's capture time (s, first image row);
+    # None without the columns, and a camera with an empty cell is not listed.
+    camera_times_s: dict[str, float] | None = None
 
 
 @dataclass
@@ -47,7 +59,7 @@ class Recording:
         if not path.is_dir():
             raise RecordingError(f"{path}: not a recording folder")
         rig = load_rig(path / "rig.json")
-        frames, warnings = _read_frames_csv(path / "frames.csv")
+        frames, warnings = _read_frames_csv(path / "frames.csv", rig.camera_names)
         if not frames:
             raise RecordingError(f"{path / 'frames.csv'}: no frames listed")
         return cls(path, rig, frames, warnings)
@@ -74,7 +86,51 @@ class Recording:
         return decode_gray(data, str(p), self.rig.camera(camera))
 
 
-def _read_frames_csv(path: Path) -> tuple[list[FrameInfo], list[str]]:
+def _camera_time_columns(path: Path, header: list[str], cameras: list[str]) -> dict[int, str]:
+    """Column index -> camera of the header's ``t_<camera>`` columns (others are ignored)."""
+    columns: dict[int, str] = {}
+    for col, name in enumerate(header[2:], start=2):
+        name = name.strip()
+        if not name.startswith(CAMERA_TIME_PREFIX):
+            continue
+        cam = name[len(CAMERA_TIME_PREFIX) :]
+        if cam not in cameras:
+            raise RecordingError(
+                f"{path}: line 1: column {name}: no camera {cam!r} in rig.json "
+                f"(cameras: {', '.join(cameras)})"
+            )
+        if cam in columns.values():
+            raise RecordingError(f"{path}: line 1: column {name} is given twice")
+        columns[col] = cam
+    return columns
+
+
+def _camera_times(
+    path: Path, lineno: int, row: list[str], columns: dict[int, str], timestamp_s: float
+) -> dict[str, float]:
+    """The row's per-camera times; an empty (or missing) cell: that camera has none."""
+    times: dict[str, float] = {}
+    for col, cam in columns.items():
+        cell = row[col].strip() if col < len(row) else ""
+        if not cell:
+            continue
+        where = f"{path}: line {lineno}: column {CAMERA_TIME_PREFIX}{cam}"
+        try:
+            t = float(cell)
+        except ValueError:
+            raise RecordingError(f"{where}: expected seconds, got {cell!r}") from None
+        if not np.isfinite(t):
+            raise RecordingError(f"{where}: expected seconds, got {cell!r}")
+        if abs(t - timestamp_s) > MAX_CAMERA_OFFSET_S:
+            raise RecordingError(
+                f"{where}: {t:g} s is {t - timestamp_s:+g} s from timestamp_s {timestamp_s:g}; "
+                "expected seconds on the same clock, within a frame period or two"
+            )
+        times[cam] = t
+    return times
+
+
+def _read_frames_csv(path: Path, cameras: list[str]) -> tuple[list[FrameInfo], list[str]]:
     warnings: list[str] = []
     try:
         text = path.read_text()
@@ -83,6 +139,7 @@ def _read_frames_csv(path: Path) -> tuple[list[FrameInfo], list[str]]:
     rows = list(csv.reader(text.splitlines()))
     if not rows or [c.strip() for c in rows[0][:2]] != ["frame", "timestamp_s"]:
         raise RecordingError(f"{path}: header must start with 'frame,timestamp_s'")
+    time_columns = _camera_time_columns(path, rows[0], cameras)
     frames: list[FrameInfo] = []
     seen: set[int] = set()
     for lineno, row in enumerate(rows[1:], start=2):
@@ -100,24 +157,38 @@ def _read_frames_csv(path: Path) -> tuple[list[FrameInfo], list[str]]:
             warnings.append(f"{path}: line {lineno}: frame {idx} listed twice, skipped")
             continue
         seen.add(idx)
-        frames.append(FrameInfo(idx, ts))
+        times = _camera_times(path, lineno, row, time_columns, ts) if time_columns else None
+        frames.append(FrameInfo(idx, ts, times))
     return frames, warnings
 
 
 class RecordingWriter:
-    """Writes a recording folder; each frame row is appended once its images are on disk."""
+    """Writes a recording folder; each frame row is appended once its images are on disk.
 
-    def __init__(self, path: str | Path, rig: Rig, ext: str = ".jpg", jpeg_quality: int = 92):
+    ``camera_times``: ``frames.csv`` gets a ``t_<camera>`` column per rig camera (each
+    camera's own capture time), for sources whose cameras are not simultaneous."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        rig: Rig,
+        ext: str = ".jpg",
+        jpeg_quality: int = 92,
+        *,
+        camera_times: bool = False,
+    ):
         self.path = Path(path)
         self.path.mkdir(parents=True, exist_ok=True)
         self.rig = rig
         self.ext = ext
         self.jpeg_quality = jpeg_quality
+        self.time_columns = rig.camera_names if camera_times else []
         save_rig(rig, self.path / "rig.json")
         for c in rig.cameras:
             (self.path / c.name).mkdir(exist_ok=True)
         self._csv = open(self.path / "frames.csv", "w", newline="")  # noqa: SIM115
-        self._csv.write("frame,timestamp_s\n")
+        extra = "".join(f",{CAMERA_TIME_PREFIX}{c}" for c in self.time_columns)
+        self._csv.write(f"frame,timestamp_s{extra}\n")
         self._csv.flush()
 
     def encode(self, image: np.ndarray) -> bytes:
@@ -128,15 +199,23 @@ class RecordingWriter:
         return buf.tobytes()
 
     def write_frame(
-        self, index: int, timestamp_s: float, images: dict[str, np.ndarray | bytes]
+        self,
+        index: int,
+        timestamp_s: float,
+        images: dict[str, np.ndarray | bytes],
+        camera_times_s: dict[str, float] | None = None,
     ) -> float:
-        """Write one frame set; values are images or already-encoded bytes. Returns the
-        timestamp as ``frames.csv`` holds it (to the microsecond), as a reader gets it."""
+        """Write one frame set; values are images or already-encoded bytes; with the
+        ``t_<camera>`` columns, ``camera_times_s`` fills them (a camera without a time gets
+        an empty cell). Returns the timestamp as ``frames.csv`` holds it (to the
+        microsecond), as a reader gets it."""
         for cam, img in images.items():
             data = img if isinstance(img, bytes) else self.encode(img)
             (self.path / cam / f"{index:06d}{self.ext}").write_bytes(data)
         text = f"{timestamp_s:.6f}"
-        self._csv.write(f"{index},{text}\n")
+        times = camera_times_s or {}
+        cells = "".join("," + (f"{times[c]:.6f}" if c in times else "") for c in self.time_columns)
+        self._csv.write(f"{index},{text}{cells}\n")
         self._csv.flush()
         return float(text)
 

@@ -56,7 +56,8 @@ class LiveRecorder:
         self.path = Path(path)
         if self.path.exists() and any(self.path.iterdir()):
             raise FileExistsError(f"{self.path}: already exists and is not empty")
-        self.writer = RecordingWriter(self.path, rig)
+        # Webcams run on their own clocks: each camera's capture time goes in frames.csv.
+        self.writer = RecordingWriter(self.path, rig, camera_times=True)
         self._poses = open(self.path / POSES, "w", encoding="utf-8")  # noqa: SIM115
         self.cameras = rig.camera_names
         self.pending = pending
@@ -132,15 +133,18 @@ class LiveRecorder:
         if self._t0 is None:
             self._t0 = fs.timestamp_s
         images: dict = {}
+        times: dict[str, float] = {}
         for cam in self.cameras:
             f = fs.frames.get(cam)
             if f is None or not f.ok:
                 self.missing += 1
-            elif f.jpeg is not None:
+                continue
+            times[cam] = f.timestamp_s - self._t0
+            if f.jpeg is not None:
                 images[cam] = f.jpeg
             else:
                 images[cam] = self.writer.encode(f.image_bgr)
-        t_s = self.writer.write_frame(self.written, fs.timestamp_s - self._t0, images)
+        t_s = self.writer.write_frame(self.written, fs.timestamp_s - self._t0, images, times)
         _remember(self._numbers, fs.index, (self.written, t_s))
         self.written += 1
 

@@ -238,7 +238,13 @@ class Tracker:
             results = list(self.executor.map(lambda a: self.process_camera(*a), args))
         return dict(zip(names, results, strict=True))
 
-    def fuse(self, frame: int, timestamp_s: float, cams: dict[str, CameraResult]) -> FrameResult:
+    def fuse(
+        self,
+        frame: int,
+        timestamp_s: float,
+        cams: dict[str, CameraResult],
+        capture_times_s: dict[str, float] | None = None,
+    ) -> FrameResult:
         t0 = time.perf_counter()
         by_body: dict[str, list[TagView]] = {b: [] for b in self.rig.bodies}
         for r in cams.values():
@@ -273,5 +279,10 @@ class Tracker:
         frame: int = 0,
         timestamp_s: float = 0.0,
         errors: dict[str, str] | None = None,
+        capture_times_s: dict[str, float] | None = None,
     ) -> FrameResult:
-        return self.fuse(frame, timestamp_s, self.detect_all(images, errors))
+        """Track one frame set. ``capture_times_s``: each camera's own capture time (its
+        first image row; a camera not listed was captured at ``timestamp_s``); the poses
+        are for ``timestamp_s``."""
+        cams = self.detect_all(images, errors)
+        return self.fuse(frame, timestamp_s, cams, capture_times_s)
