@@ -204,6 +204,19 @@ class Motion:
 
 
 @dataclass(frozen=True)
+class CameraClocks:
+    """When each camera captures. Webcams are not synchronized: each runs on its own clock
+    (a phase within the frame period, a few ms of jitter) and most expose their rows one
+    after another (rolling shutter). The default is the ideal synchronized global shutter."""
+
+    free_running: bool = False  # each camera at a random phase within the frame period
+    jitter_ms: tuple[float, float] = (0.0, 0.0)  # per camera, a bound drawn in this range;
+    # each frame's capture time is off by up to that bound (uniform)
+    readout_ms: tuple[float, float] = (0.0, 0.0)  # per camera, drawn in this range: the
+    # time from the first image row's exposure to the last's (0: global shutter)
+
+
+@dataclass(frozen=True)
 class EventTemplate:
     """An event repeated every period: a hand passing in front of a camera, or a covered lens."""
 
@@ -288,6 +301,7 @@ class SimParams:
     digitization: DigitizationSpec | None = None
     coil_pivot: CoilPivotSpec | None = None  # the coil rocked on a divot instead of targets
     fps: float = 30.0
+    clocks: CameraClocks = field(default_factory=CameraClocks)
     # Resting head in the world (z up): a pose that is not the identity, so convention
     # mistakes in a tracker cannot hide behind it.
     head_rest_position_world: Vec3 = (0.05, -0.02, 1.15)
@@ -362,6 +376,13 @@ STILL = Motion(
 )
 HANDLE_MARK_COIL = (0.06, 0.0, 0.0)
 
+# Free-running webcams on the paper's rig: the coil moved between targets at 50-100 mm/s
+# (mean speed of a move; 54-81 mm in 0.8-1.1 s), with short dwells, so a 150-frame
+# recording is mostly motion. ``unsync-sync`` is the same motion seen by synchronized
+# global-shutter cameras: what the unsynchronized tracking is compared with.
+UNSYNC_MOTION = Motion(dwell_frames=(15, 25), move_frames=(24, 32), first_dwell_frames=15)
+FREE_RUNNING = CameraClocks(free_running=True, jitter_ms=(1.0, 3.0), readout_ms=(20.0, 30.0))
+
 PRESETS: dict[str, SimParams] = {
     "paper": SimParams("paper", events=PAPER_EVENTS),
     "registration": SimParams(
@@ -373,6 +394,8 @@ PRESETS: dict[str, SimParams] = {
     ),
     "noextrinsics": SimParams("noextrinsics", events=PAPER_EVENTS, write_extrinsics=False),
     "static": SimParams("static", motion=STILL),
+    "unsync": SimParams("unsync", motion=UNSYNC_MOTION, events=PAPER_EVENTS, clocks=FREE_RUNNING),
+    "unsync-sync": SimParams("unsync-sync", motion=UNSYNC_MOTION, events=PAPER_EVENTS),
     # 10 frames/s: a slow rocking (6 s for 60 frames) in few frames.
     "coilpivot": SimParams("coilpivot", motion=STILL, coil_pivot=CoilPivotSpec(), fps=10.0),
     "coilhandle": SimParams(

@@ -29,14 +29,26 @@ from navapp.sim.presets import SimParams
 from navapp.sim.scene import SceneState, SimScene
 
 
-def poses_line(st: SceneState) -> dict:
-    """One line of truth/poses.jsonl; every body other than the head also relative to it."""
+def poses_line(st: SceneState, cameras: dict[str, SceneState] | None = None) -> dict:
+    """One line of truth/poses.jsonl; every body other than the head also relative to it.
+
+    The poses are at the frame set's time (``timestamp_s`` of ``frames.csv``): what a
+    tracker's estimate is compared with. ``cameras`` (free-running cameras): each camera's
+    capture time (its first image row, ``t_<camera>`` of ``frames.csv``) and the poses
+    then, under ``"cameras"``."""
     d: dict = {"frame": st.frame, "timestamp_s": round(st.timestamp_s, 6)}
     for name, T in st.T_world_body.items():
         d[f"T_world_{name}"] = as_list(T)
     for name in st.T_world_body:
         if name != "head":
             d[f"T_head_{name}"] = as_list(st.T("head", name))
+    if cameras:
+        d["cameras"] = {}
+        for cam, cs in cameras.items():
+            c = poses_line(cs)
+            del c["frame"]
+            c["t_s"] = c.pop("timestamp_s")
+            d["cameras"][cam] = c
     return d
 
 
@@ -77,7 +89,11 @@ def _write(
     render_s = 0.0
     with (
         RecordingWriter(
-            out_dir, scene.rig_for_recording, ".jpg", scene.params.sensor.jpeg_quality
+            out_dir,
+            scene.rig_for_recording,
+            ".jpg",
+            scene.params.sensor.jpeg_quality,
+            camera_times=not scene.clocks.synchronized,
         ) as writer,
         atomicio.atomic_open(truth_dir / "poses.jsonl") as poses_f,
         atomicio.atomic_open(truth_dir / "visibility.jsonl") as vis_f,
@@ -89,10 +105,14 @@ def _write(
             images, truth = scene.render_with_truth(f)
             render_s += time.perf_counter() - t1
             st = scene.state(f)
+            times, per_camera = None, None
+            if not scene.clocks.synchronized:
+                times = scene.camera_times_s(f)
+                per_camera = {c: SceneState(f, t, scene.poses_at(t)) for c, t in times.items()}
             if pending is not None:
                 pending.result()
-            pending = pool.submit(writer.write_frame, f, st.timestamp_s, images)
-            poses_f.write(json.dumps(poses_line(st)) + "\n")
+            pending = pool.submit(writer.write_frame, f, st.timestamp_s, images, times)
+            poses_f.write(json.dumps(poses_line(st, per_camera)) + "\n")
             cams = {name: tr.to_json() for name, tr in truth.items()}
             vis_f.write(json.dumps({"frame": f, "cameras": cams}) + "\n")
             if on_frame is not None:

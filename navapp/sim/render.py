@@ -20,6 +20,7 @@ Image values are in DN (0..255) as float32 until the final conversion to uint8.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -36,6 +37,7 @@ Array = np.ndarray
 
 FACING_LIMIT_DEG = 80.0  # "full" needs the tag normal within this angle of the camera
 CORNER_MARGIN_PX = 2.0  # "full" needs the corners this far inside the image edge
+ROLLING_MARGIN_PX = 4  # a rolling-shutter tag's box grows by this (its image is sheared)
 HAND_ALPHA_OCCLUDES = 1.0 / 255.0  # a hand this opaque over a pixel hides what is behind
 PRINT_BLACK = 0.05  # albedo of the printed black cells
 PRINT_WHITE = 0.86
@@ -128,6 +130,16 @@ def valid_radius(K: Array, dist: Array, width: int, height: int) -> float:
 
 
 @dataclass(frozen=True)
+class RollingShutter:
+    """A tag seen by a rolling-shutter camera: image row v is exposed at
+    ``t_row0_s + v * row_time_s``, when the tag was at ``T_world_tag_at(t)``."""
+
+    t_row0_s: float
+    row_time_s: float
+    T_world_tag_at: Callable[[float], Array]
+
+
+@dataclass(frozen=True)
 class TagInstance:
     """A tag in one frame: pose(s) in the world and its printed albedo."""
 
@@ -139,6 +151,7 @@ class TagInstance:
     shade_dn: float  # DN of a white-albedo-1 surface lit like this tag
     T_world_tag_open: Array | None = None  # at shutter open/close, for motion blur
     T_world_tag_close: Array | None = None
+    rolling: RollingShutter | None = None  # per-row poses (T_world_tag: the middle row's)
 
 
 @dataclass(frozen=True)
@@ -211,6 +224,9 @@ class _TagGeo:
     corners_in_margin: bool
     box: tuple[int, int, int, int] | None  # printed square's pixel box (half-open)
     motion_px: Array | None  # image displacement of the centre during the exposure
+    # Rolling shutter: R and p0 of every row of ``box`` ((h, 3, 3), (h, 3)); R and p0
+    # above are those at the tag centre's row.
+    rows: tuple[Array, Array] | None = None
 
 
 @dataclass
@@ -385,14 +401,55 @@ class CameraRenderer:
                 sub[vv[closer], uu[closer]] = buf[vv[closer], uu[closer]]
         return (rv0, rv1, ru0, ru1), canvas, planes
 
+    def _T_cam_tag_at_row(self, rs: RollingShutter, v: float) -> Array:
+        return self.T_cam_world @ rs.T_world_tag_at(rs.t_row0_s + v * rs.row_time_s)
+
+    def _rolling_point(self, rs: RollingShutter, p_tag: Array, v: float) -> tuple[Array, float]:
+        """A tag point seen by a rolling shutter: the row it lands on is the row exposed
+        while it is there (a fixed point, found in a few steps: the image moves a few px
+        per ms and a row takes ~25 us). Returns (camera-frame point, row)."""
+        for _ in range(4):
+            T = self._T_cam_tag_at_row(rs, v)
+            p = T[:3, :3] @ p_tag + T[:3, 3]
+            if not self.valid_cam(p[None])[0]:
+                return p, v
+            v_new = float(self.project_cam(p[None])[0, 1])
+            if abs(v_new - v) < 1e-4:
+                return p, v_new
+            v = v_new
+        return p, v
+
+    def _row_poses(self, rs: RollingShutter, v0: int, v1: int) -> tuple[Array, Array]:
+        """R_cam_tag and the centre of rows v0..v1-1: exact at knots 16 rows apart and
+        interpolated between them (the pose changes by micrometres over 16 rows)."""
+        knots = np.unique(np.append(np.arange(v0, v1, 16), v1 - 1)).astype(float)
+        Ts = np.array([self._T_cam_tag_at_row(rs, v) for v in knots])
+        rows = np.arange(v0, v1, dtype=float)
+        R = np.empty((len(rows), 3, 3))
+        p = np.empty((len(rows), 3))
+        for i in range(3):
+            p[:, i] = np.interp(rows, knots, Ts[:, i, 3])
+            for j in range(3):
+                R[:, i, j] = np.interp(rows, knots, Ts[:, i, j])
+        return R, p
+
     def _tag_geometry(self, inst: TagInstance) -> _TagGeo:
-        T = self.T_cam_world @ inst.T_world_tag
+        rs = inst.rolling
+        if rs is None:
+            T = self.T_cam_world @ inst.T_world_tag
+        else:  # the pose when the tag centre's row was exposed
+            v_c = self._rolling_point(rs, np.zeros(3), self.H / 2)[1]
+            T = self._T_cam_tag_at_row(rs, v_c)
         R, p0 = T[:3, :3], T[:3, 3]
         n = R[:, 2]
         dist0 = float(np.linalg.norm(p0))
         cos_a = float(-(n @ p0) / dist0)
         angle = math.degrees(math.acos(max(-1.0, min(1.0, cos_a))))
         corners_cam = tag_corners_tag(inst.size_m) @ R.T + p0
+        if rs is not None:  # each corner where it was when its own row was exposed
+            corners_cam = np.array(
+                [self._rolling_point(rs, c, v_c)[0] for c in tag_corners_tag(inst.size_m)]
+            )
         ok = self.valid_cam(corners_cam)
         corners_px = self.project_cam(corners_cam) if ok.all() else None
         in_img = in_margin = False
@@ -411,7 +468,17 @@ class CameraRenderer:
             ends = np.array([inst.T_world_tag_open[:3, 3], inst.T_world_tag_close[:3, 3]])
             uv = self.project_world(ends)
             motion = uv[1] - uv[0]
-        return _TagGeo(inst, R, p0, angle, cos_a > 0, corners_px, in_img, in_margin, box, motion)
+        rows = None
+        if rs is not None and box is not None:
+            # The image of a moving tag is sheared by its motion over the box's rows: a few
+            # pixels of margin hold it.
+            v0, v1, u0, u1 = box
+            m = ROLLING_MARGIN_PX
+            box = (max(v0 - m, 0), min(v1 + m, self.H), max(u0 - m, 0), min(u1 + m, self.W))
+            rows = self._row_poses(rs, box[0], box[1])
+        return _TagGeo(
+            inst, R, p0, angle, cos_a > 0, corners_px, in_img, in_margin, box, motion, rows
+        )
 
     def _tag_box(self, size_m: float, R: Array, p0: Array) -> tuple[int, int, int, int] | None:
         """Pixel box of the printed square, from its densely sampled, distorted outline."""
@@ -439,8 +506,28 @@ class CameraRenderer:
             return None
         return int(v0), int(v1), int(u0), int(u1)
 
-    def _plane_coords(self, geo: _TagGeo, x: Array, y: Array) -> tuple[Array, Array, Array]:
-        """Depth z and in-plane tag coordinates (a, b) where rays (x, y, 1) meet a tag."""
+    def _plane_coords(
+        self, geo: _TagGeo, x: Array, y: Array, per_row: bool = False
+    ) -> tuple[Array, Array, Array]:
+        """Depth z and in-plane tag coordinates (a, b) where rays (x, y, 1) meet a tag.
+
+        ``per_row``: x and y are the sub-samples (h, s, w, s) of ``geo.box`` and each row
+        meets the tag where it was when that row was exposed (``geo.rows``)."""
+        if per_row and geo.rows is not None:
+            R, p0 = geo.rows
+            n, c0, c1 = R[:, :, 2], R[:, :, 0], R[:, :, 1]  # (h, 3)
+
+            def k(v: Array) -> Array:  # a per-row scalar, broadcast over (h, s, w, s)
+                return v.astype(np.float32)[:, None, None, None]
+
+            def dot(u: Array) -> Array:
+                return k(np.einsum("hi,hi->h", u, p0))
+
+            with np.errstate(divide="ignore", invalid="ignore"):
+                z = dot(n) / (k(n[:, 0]) * x + k(n[:, 1]) * y + k(n[:, 2]))
+            a = z * (k(c0[:, 0]) * x + k(c0[:, 1]) * y + k(c0[:, 2])) - dot(c0)
+            b = z * (k(c1[:, 0]) * x + k(c1[:, 1]) * y + k(c1[:, 2])) - dot(c1)
+            return z, a, b
         R, p0 = geo.R, geo.p0
         n = R[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -467,7 +554,7 @@ class CameraRenderer:
         wu = self._w[None, None, None, :]
         x = A[:, :, :-1, 0, None] * (1 - wu) + A[:, :, 1:, 0, None] * wu  # (h, s, w, s)
         y = A[:, :, :-1, 1, None] * (1 - wu) + A[:, :, 1:, 1, None] * wu
-        z, a, b = self._plane_coords(geo, x, y)
+        z, a, b = self._plane_coords(geo, x, y, per_row=True)
         half = np.float32(PRINTED_HALF * inst.size_m)
         inside = (np.abs(a) < half) & (np.abs(b) < half) & (z > 0)
         n_in = int(np.count_nonzero(inside))

@@ -17,7 +17,7 @@ import math
 import os
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -44,6 +44,7 @@ from navapp.sim.render import (
     CameraTruth,
     FrameScene,
     PartInstance,
+    RollingShutter,
     TagInstance,
     tag_texture,
 )
@@ -71,11 +72,65 @@ class SceneState:
 
 
 @dataclass(frozen=True)
+class _TagPose:
+    """``T_world_tag`` of one tag as a function of time (s), for the rolling shutter."""
+
+    T_world_body: Callable[[float], Array]
+    T_body_tag: Array
+
+    def __call__(self, t_s: float) -> Array:
+        return self.T_world_body(t_s) @ self.T_body_tag
+
+
+@dataclass(frozen=True)
 class _Body:
     name: str
     parts: list[MeshPart]
     tags: list[TagSpec]
     T_world_body: Callable[[float], Array]  # of time, seconds
+
+
+@dataclass(frozen=True)
+class CameraClockModel:
+    """Each camera's capture times (``CameraClocks``): a phase within the frame period, a
+    bound on its jitter and its rolling shutter's row time; all zero when synchronized."""
+
+    fps: float
+    seed: int
+    phase_s: tuple[float, ...]
+    jitter_s: tuple[float, ...]
+    row_time_s: tuple[float, ...]
+
+    @classmethod
+    def random(cls, p: SimParams, seed: int) -> CameraClockModel:
+        rng = np.random.default_rng([seed, 15])
+        n = len(p.cameras)
+        c = p.clocks
+        phase = rng.uniform(0.0, 1.0 / p.fps, n) if c.free_running else np.zeros(n)
+        jitter = rng.uniform(*c.jitter_ms, n) / 1000.0
+        readout = rng.uniform(*c.readout_ms, n) / 1000.0
+        rows = [readout[i] / cam.height for i, cam in enumerate(p.cameras)]
+        return cls(p.fps, seed, tuple(map(float, phase)), tuple(map(float, jitter)), tuple(rows))
+
+    @property
+    def synchronized(self) -> bool:
+        """Every camera captures every row at the frame's nominal time."""
+        return not any(self.phase_s) and not any(self.jitter_s) and not any(self.row_time_s)
+
+    def camera_time_s(self, frame: int, camera_index: int) -> float:
+        """When ``camera_index`` exposed the first row of its image of ``frame``."""
+        t = frame / self.fps + self.phase_s[camera_index]
+        j = self.jitter_s[camera_index]
+        if j:
+            ss = np.random.SeedSequence([self.seed, frame, camera_index, 15])
+            t += float(np.random.default_rng(ss).uniform(-j, j))
+        return t
+
+    def frame_time_s(self, frame: int) -> float:
+        """The frame set's time: the earliest camera's, as a live source stamps its sets."""
+        if self.synchronized:
+            return frame / self.fps
+        return min(self.camera_time_s(frame, i) for i in range(len(self.phase_s)))
 
 
 def camera_model(spec: CameraSpec, T_world_head_rest: Array) -> CameraModel:
@@ -148,8 +203,12 @@ class SimScene:
             "head": _Body("head", [self.head.part], head_tags, self._T_world_head),
             "coil": _Body("coil", coil_parts, coil_tags, self._T_world_coil),
         }
-        self._cache: tuple[int, FrameScene, dict[str, CameraLayout]] | None = None
-        self._cameras = tuple(camera_model(c, self.T_world_head_rest) for c in p.cameras)
+        self._cache: tuple[int, dict[str, FrameScene], dict[str, CameraLayout]] | None = None
+        self.clocks = CameraClockModel.random(p, self.seed)
+        self._cameras = tuple(
+            replace(camera_model(c, self.T_world_head_rest), row_time_s=rt)
+            for c, rt in zip(p.cameras, self.clocks.row_time_s, strict=True)
+        )
         self._textures: dict[int, Array] = {}
         self._update_rig()
         self.script: DigitizationScript | None = None
@@ -316,8 +375,13 @@ class SimScene:
         return {name: b.T_world_body(t) for name, b in self._bodies.items()}
 
     def state(self, frame: int) -> SceneState:
-        t = frame / self.fps
+        """True poses at the frame set's time (``CameraClockModel.frame_time_s``)."""
+        t = self.clocks.frame_time_s(frame)
         return SceneState(frame, t, self.poses_at(t))
+
+    def camera_times_s(self, frame: int) -> dict[str, float]:
+        """Each camera's capture time of ``frame`` (its first image row), by camera name."""
+        return {c.name: self.clocks.camera_time_s(frame, i) for i, c in enumerate(self._cameras)}
 
     def coil_targets_head(self) -> dict[str, Array]:
         """``T_head_coil`` exactly on each target: where a marked target would be."""
@@ -325,20 +389,34 @@ class SimScene:
         return {tg.name: traj.T_head_target(i) for i, tg in enumerate(traj.targets)}
 
     # ---- frames -------------------------------------------------------------------
-    def _frame_scene(self, frame: int) -> FrameScene:
-        st = self.state(frame)
+    def _frame_scenes(self, frame: int) -> dict[str, FrameScene]:
+        """What each camera sees of ``frame``: one shared scene when the cameras are
+        synchronized, else one per camera at its own time and with its row time."""
+        if self.clocks.synchronized:
+            fs = self._frame_scene(frame, self.state(frame).timestamp_s)
+            return {c.name: fs for c in self._cameras}
+        out = {}
+        for i, c in enumerate(self._cameras):
+            t_row0 = self.clocks.camera_time_s(frame, i)
+            out[c.name] = self._frame_scene(frame, t_row0, c.row_time_s, c.height)
+        return out
+
+    def _frame_scene(
+        self, frame: int, t_row0_s: float, row_time_s: float = 0.0, rows: int = 0
+    ) -> FrameScene:
+        """The scene at ``t_row0_s``; under a rolling shutter the meshes are posed at the
+        middle row's time and the tags row by row (``RollingShutter``)."""
+        t_s = t_row0_s + row_time_s * rows / 2
+        poses = self.poses_at(t_s)
         li = self.params.lighting
         exp_s = self.params.sensor.motion_blur_exposure_s
         shutter = None
         if exp_s > 0:  # poses at shutter open and close, for motion blur
-            shutter = (
-                self.poses_at(st.timestamp_s - exp_s / 2),
-                self.poses_at(st.timestamp_s + exp_s / 2),
-            )
+            shutter = (self.poses_at(t_s - exp_s / 2), self.poses_at(t_s + exp_s / 2))
         parts, colours, tags = [], [], []
         base = 0
         for name, body in self._bodies.items():
-            T = st.T_world_body[name]
+            T = poses[name]
             for part in body.parts:
                 parts.append(PartInstance(part, T, base))
                 n_w = part.face_normals @ T[:3, :3].T
@@ -354,6 +432,10 @@ class SimScene:
                         "T_world_tag_open": shutter[0][name] @ spec.T_body_tag,
                         "T_world_tag_close": shutter[1][name] @ spec.T_body_tag,
                     }
+                if row_time_s > 0:
+                    extra["rolling"] = RollingShutter(
+                        t_row0_s, row_time_s, _TagPose(body.T_world_body, spec.T_body_tag)
+                    )
                 tags.append(
                     TagInstance(
                         spec.id,
@@ -366,19 +448,19 @@ class SimScene:
                     )
                 )
         face_dn = np.concatenate(colours).astype(np.float32)
-        return FrameScene(frame, parts, face_dn, tags, st.T_world_body["head"][:3, 3].copy())
+        return FrameScene(frame, parts, face_dn, tags, poses["head"][:3, 3].copy())
 
-    def _layouts(self, frame: int) -> tuple[FrameScene, dict[str, CameraLayout]]:
+    def _layouts(self, frame: int) -> tuple[dict[str, FrameScene], dict[str, CameraLayout]]:
         if self._cache is not None and self._cache[0] == frame:
             return self._cache[1], self._cache[2]
-        fs = self._frame_scene(frame)
+        fss = self._frame_scenes(frame)
         futures = [
-            self._pool.submit(r.layout, fs, self.events.active(frame, r.index))
+            self._pool.submit(r.layout, fss[r.cam.name], self.events.active(frame, r.index))
             for r in self.renderers
         ]
         lays = {r.cam.name: f.result() for r, f in zip(self.renderers, futures, strict=True)}
-        self._cache = (frame, fs, lays)
-        return fs, lays
+        self._cache = (frame, fss, lays)
+        return fss, lays
 
     def truth(self, frame: int) -> dict[str, CameraTruth]:
         """What each camera really sees at ``frame`` (cheaper than rendering)."""
@@ -395,14 +477,14 @@ class SimScene:
     def render_with_truth(self, frame: int) -> tuple[dict[str, Array], dict[str, CameraTruth]]:
         """Images and truth of every camera; cameras are rendered in parallel threads."""
         if self._cache is not None and self._cache[0] == frame:
-            fs, lays = self._cache[1], self._cache[2]
+            fss, lays = self._cache[1], self._cache[2]
         else:
-            fs, lays = self._frame_scene(frame), {}
+            fss, lays = self._frame_scenes(frame), {}
         futures = [
             self._pool.submit(
                 self._render_camera,
                 r,
-                fs,
+                fss[r.cam.name],
                 lays.get(r.cam.name) or self.events.active(frame, r.index),
                 self.noise_seed(frame, r.index),
             )
@@ -410,7 +492,7 @@ class SimScene:
         ]
         done = {r.cam.name: f.result() for r, f in zip(self.renderers, futures, strict=True)}
         lays = {name: d[0] for name, d in done.items()}
-        self._cache = (frame, fs, lays)
+        self._cache = (frame, fss, lays)
         return {name: d[1] for name, d in done.items()}, {k: v.truth for k, v in lays.items()}
 
     @staticmethod
