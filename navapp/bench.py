@@ -18,6 +18,29 @@ import numpy as np
 from navapp.geometry import rotation_error_deg, transform_points
 
 POINT_ALONG_COIL_Z_M = np.array([0.0, 0.0, 0.020])
+# The coil is "in motion" while its true +20 mm point moves faster than this in the head,
+# "still" while slower than STILL_BELOW_MM_S (free-running cameras matter only in motion).
+MOVING_ABOVE_MM_S = 20.0
+STILL_BELOW_MM_S = 2.0
+
+
+def point_speed_mm_s(truth: dict[int, dict]) -> dict[int, float]:
+    """Per frame: speed of the true +20 mm point in the head frame (central differences of
+    the truth at the frame sets' times; one-sided at the ends and at gaps)."""
+    frames = sorted(truth)
+    p = {
+        f: transform_points(np.array(truth[f]["T_head_coil"]), POINT_ALONG_COIL_Z_M)
+        for f in frames
+        if "T_head_coil" in truth[f]
+    }
+    out = {}
+    for f in p:
+        a = f - 1 if f - 1 in p else f
+        b = f + 1 if f + 1 in p else f
+        dt = truth[b]["timestamp_s"] - truth[a]["timestamp_s"]
+        if dt > 0:
+            out[f] = 1000.0 * float(np.linalg.norm(p[b] - p[a])) / dt
+    return out
 
 
 def load_truth(rec: Path) -> tuple[dict[int, dict], dict[int, dict]]:
@@ -55,6 +78,8 @@ class RunFigures:
     trans_err_mm: list[float] = field(default_factory=list)
     rot_err_deg: list[float] = field(default_factory=list)
     p20_err_mm: list[float] = field(default_factory=list)
+    p20_moving_err_mm: list[float] = field(default_factory=list)  # coil in motion
+    p20_still_err_mm: list[float] = field(default_factory=list)  # coil still in the head
     coil_pos_head_mm: list[list[float]] = field(default_factory=list)
     # the output's own 1-sigma of the coil-in-head position, beside each translation error
     sigma_mm: list[float] = field(default_factory=list)
@@ -95,6 +120,7 @@ class RunFigures:
             self._stats(self.p20_err_mm),
         )
         ms = self._stats(self.frame_ms)
+        moving, still = self._stats(self.p20_moving_err_mm), self._stats(self.p20_still_err_mm)
         return {
             "preset": self.preset,
             "detector": self.detector,
@@ -104,6 +130,16 @@ class RunFigures:
             "coil_in_head_translation_mm": {"median": t[0], "p95": t[1]},
             "coil_in_head_rotation_deg": {"median": r[0], "p95": r[1]},
             "point_20mm_along_coil_z_mm": {"median": p[0], "p95": p[1]},
+            "point_20mm_moving_mm": {
+                "median": moving[0],
+                "p95": moving[1],
+                "frames": len(self.p20_moving_err_mm),
+            },
+            "point_20mm_still_mm": {
+                "median": still[0],
+                "p95": still[1],
+                "frames": len(self.p20_still_err_mm),
+            },
             "precision_coil_position_mm": dict(
                 zip(("max_axis_std", "std_3d"), self.precision_mm(), strict=True)
             ),
@@ -151,7 +187,25 @@ class BenchReport:
                 f"| {f('coil_in_head_rotation_deg')} | {f('point_20mm_along_coil_z_mm')} "
                 f"| {prec_s} | {cov} | {over} | {f('frame_set_ms', 1)} |"
             )
-        return "\n".join(rows) + f"\n\nmachine: {self.machine}"
+        return "\n".join(rows) + "\n\n" + self.motion_table() + f"\n\nmachine: {self.machine}"
+
+    def motion_table(self) -> str:
+        """The +20 mm point while the coil moves and while it is still (free-running
+        cameras are judged in motion against their synchronized twin)."""
+        rows = [
+            f"| preset | detector | fusion | +20 mm point in motion (> {MOVING_ABOVE_MM_S:g} mm/s) "
+            f"mm (med/p95) | frames | still (< {STILL_BELOW_MM_S:g} mm/s) mm (med/p95) | frames |",
+            "|" + "---|" * 7,
+        ]
+        for r in self.runs:
+            j = r.to_json()
+            f = _med_p95_formatter(j)
+            mv, st = j["point_20mm_moving_mm"], j["point_20mm_still_mm"]
+            rows.append(
+                f"| {r.preset} | {r.detector} | {r.fusion} | {f('point_20mm_moving_mm')} "
+                f"| {mv['frames']} | {f('point_20mm_still_mm')} | {st['frames']} |"
+            )
+        return "\n".join(rows)
 
     def to_json(self) -> dict:
         return {"machine": self.machine, "runs": [r.to_json() for r in self.runs]}
@@ -159,6 +213,7 @@ class BenchReport:
 
 def evaluate(rec: Path, poses_jsonl: Path, figures: RunFigures, rig) -> None:
     truth, vis = load_truth(rec)
+    speed = point_speed_mm_s(truth)
     tag_ids = {b: {t.id for t in spec.tags} for b, spec in rig.bodies.items()}
     visible = dict.fromkeys(rig.bodies, 0)
     tracked_when_visible = dict.fromkeys(rig.bodies, 0)
@@ -181,7 +236,13 @@ def evaluate(rec: Path, poses_jsonl: Path, figures: RunFigures, rig) -> None:
         figures.rot_err_deg.append(rotation_error_deg(T_est[:3, :3], T_true[:3, :3]))
         p_est = transform_points(T_est, POINT_ALONG_COIL_Z_M)
         p_true = transform_points(T_true, POINT_ALONG_COIL_Z_M)
-        figures.p20_err_mm.append(1000 * float(np.linalg.norm(p_est - p_true)))
+        err_mm = 1000 * float(np.linalg.norm(p_est - p_true))
+        figures.p20_err_mm.append(err_mm)
+        v = speed.get(fr)
+        if v is not None and v > MOVING_ABOVE_MM_S:
+            figures.p20_moving_err_mm.append(err_mm)
+        elif v is not None and v < STILL_BELOW_MM_S:
+            figures.p20_still_err_mm.append(err_mm)
         figures.coil_pos_head_mm.append((1000 * T_est[:3, 3]).tolist())
         sigma = est.get("T_head_coil_sigma")
         if sigma is not None:

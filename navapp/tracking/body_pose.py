@@ -79,6 +79,16 @@ def right_log(T0: np.ndarray, T: np.ndarray) -> np.ndarray:
     return np.concatenate([so3_log(D[:3, :3]), D[:3, 3]])
 
 
+@dataclass(frozen=True)
+class Placement:
+    """A view's tag in the body at the fit's time, when not the rig's ``T_body_tag``: a
+    free-running camera saw the moving body earlier or later, and a rolling shutter saw
+    each corner at its own row's time (``navapp.tracking.motion``)."""
+
+    T_body_tag: np.ndarray  # (4, 4) the tag as a whole (for the view's IPPE candidates)
+    corners_body: np.ndarray  # (4, 3) each corner, body frame, OpenCV order
+
+
 @dataclass
 class _Problem:
     """All corner observations of one body, flattened across cameras.
@@ -95,6 +105,7 @@ class _Problem:
     view_of_point: np.ndarray  # (n,)
     wr: np.ndarray  # (2n,) weight of each residual: (CORNER_SIGMA_PX / view's corner sigma)^2
     views: list[TagView]
+    placements: list[Placement] | None  # per view, when not the rig's (a moving body)
 
     def p_cam(self, T_world_body: np.ndarray) -> np.ndarray:
         p_world = self.pts_body @ T_world_body[:3, :3].T + T_world_body[:3, 3]
@@ -116,14 +127,32 @@ class _Problem:
         return np.repeat(self.view_of_point, 2)
 
 
-def _build(body: BodySpec, views: list[TagView], cameras: dict[str, CameraModel]) -> _Problem:
+def _placement(body: BodySpec, placements: list[Placement] | None, i: int, tag_id: int):
+    """``T_body_tag`` of view ``i``: its placement, else the rig's."""
+    if placements is not None:
+        return placements[i].T_body_tag
+    return next(t.T_body_tag for t in body.tags if t.id == tag_id)
+
+
+def _build(
+    body: BodySpec,
+    views: list[TagView],
+    cameras: dict[str, CameraModel],
+    placements: list[Placement] | None = None,
+) -> _Problem:
+    """``placements``: per view, where its tag was in the body at the fit's time (a view
+    taken earlier or later by a free-running camera sees the moving body elsewhere,
+    ``navapp.tracking.motion``); None: the rig's ``T_body_tag``."""
     tags = {t.id: t for t in body.tags}
     pts, px, R_cw, t_cw, intr, vop, wr = [], [], [], [], [], [], []
     for i, v in enumerate(views):
         cam = cameras[v.camera]
         tag = tags[v.tag_id]
         T_cw = inv_T(cam.T_world_cam)
-        pts.append(transform_points(tag.T_body_tag, tag_corners_tag(tag.size_m)))
+        if placements is None:
+            pts.append(transform_points(tag.T_body_tag, tag_corners_tag(tag.size_m)))
+        else:
+            pts.append(placements[i].corners_body)
         px.append(v.corners_px)
         R_cw.append(np.broadcast_to(T_cw[:3, :3], (4, 3, 3)))
         t_cw.append(np.broadcast_to(T_cw[:3, 3], (4, 3)))
@@ -143,6 +172,7 @@ def _build(body: BodySpec, views: list[TagView], cameras: dict[str, CameraModel]
         np.concatenate(vop),
         np.concatenate(wr),
         list(views),
+        None if placements is None else list(placements),
     )
 
 
@@ -235,20 +265,23 @@ def _covariance(H: np.ndarray, r: np.ndarray, wr: np.ndarray) -> np.ndarray:
 
 
 def candidates_from_views(
-    body: BodySpec, views: list[TagView], cameras: dict[str, CameraModel]
+    body: BodySpec,
+    views: list[TagView],
+    cameras: dict[str, CameraModel],
+    placements: list[Placement] | None = None,
 ) -> list[np.ndarray]:
     """Every body pose that any single view (either IPPE solution) implies."""
-    tags = {t.id: t for t in body.tags}
     out = []
-    for v in views:
+    for i, v in enumerate(views):
         T_world_cam = cameras[v.camera].T_world_cam
-        T_tag_body = inv_T(tags[v.tag_id].T_body_tag)
+        T_tag_body = inv_T(_placement(body, placements, i, v.tag_id))
         out.extend(T_world_cam @ T_cam_tag @ T_tag_body for T_cam_tag in v.candidates())
     return out
 
 
 def _subproblem(prob: _Problem, body: BodySpec, keep: list[int], cameras) -> _Problem:
-    return _build(body, [prob.views[i] for i in keep], cameras)
+    placements = None if prob.placements is None else [prob.placements[i] for i in keep]
+    return _build(body, [prob.views[i] for i in keep], cameras, placements)
 
 
 def _start(
@@ -293,8 +326,12 @@ def fuse_joint(
     views: list[TagView],
     cameras: dict[str, CameraModel],
     T_prior: np.ndarray | None = None,
+    placements: list[Placement] | None = None,
 ) -> BodyPose | None:
     """Robust joint estimate of ``T_world_body``; None when no view is usable.
+
+    ``placements``: per view, the tag's pose in the body at the estimate's time (views
+    of free-running cameras, propagated by the body's motion); None: the rig's.
 
     Start: the candidate (from any view's IPPE solutions, or the previous pose)
     with the lowest robust cost over all corners, which settles each view's
@@ -303,12 +340,12 @@ def fuse_joint(
     the others (fitted without it) explain worst is dropped if it exceeds the
     outlier limit, and the pose is re-solved.
     """
-    views = [v for v in views if cameras[v.camera].T_world_cam is not None]
+    views, placements = _posed(views, cameras, placements)
     if not views:
         return None
     rejected: list[tuple[str, int, str]] = []
-    prob = _build(body, views, cameras)
-    cands = candidates_from_views(body, views, cameras)
+    prob = _build(body, views, cameras, placements)
+    cands = candidates_from_views(body, views, cameras, placements)
     if T_prior is not None:
         cands.append(T_prior)
     T, H = _start(prob, cands, T_prior)
@@ -327,7 +364,7 @@ def fuse_joint(
             keep = [k for k in range(len(prob.views)) if k != i]
             sub = _subproblem(prob, body, keep, cameras)
             T_i, H_i = _refine(sub, T, iters=5)
-            r_i = _build(body, [prob.views[i]], cameras).residuals(T_i)
+            r_i = _subproblem(prob, body, [i], cameras).residuals(T_i)
             err = float(np.sqrt(np.mean(r_i[0::2] ** 2 + r_i[1::2] ** 2)))
             rest = float(np.median(_view_rms(sub, T_i)))
             key = (max(rest, floor), -err)
@@ -354,25 +391,38 @@ def fuse_joint(
     )
 
 
+def _posed(
+    views: list[TagView],
+    cameras: dict[str, CameraModel],
+    placements: list[Placement] | None,
+) -> tuple[list[TagView], list[Placement] | None]:
+    """The views of cameras with a known pose, and their placements."""
+    keep = [i for i, v in enumerate(views) if cameras[v.camera].T_world_cam is not None]
+    kept = [views[i] for i in keep]
+    return kept, None if placements is None else [placements[i] for i in keep]
+
+
 def fuse_paper(
-    body: BodySpec, views: list[TagView], cameras: dict[str, CameraModel]
+    body: BodySpec,
+    views: list[TagView],
+    cameras: dict[str, CameraModel],
+    placements: list[Placement] | None = None,
 ) -> BodyPose | None:
     """Hu et al.'s fusion: each view's body pose, weighted by its inverse variance.
 
     Positions are combined in information form with each view's per-axis sigma
     rotated into the world frame; rotations by a weighted quaternion mean with
-    weights 1 / sigma_distance^2.
+    weights 1 / sigma_distance^2. ``placements`` as in ``fuse_joint``.
     """
-    views = [v for v in views if cameras[v.camera].T_world_cam is not None]
+    views, placements = _posed(views, cameras, placements)
     if not views:
         return None
-    tags = {t.id: t for t in body.tags}
     info = np.zeros((3, 3))
     info_t = np.zeros(3)
     Rs, ws = [], []
-    for v in views:
+    for i, v in enumerate(views):
         T_world_cam = cameras[v.camera].T_world_cam
-        T = T_world_cam @ v.T_cam_tag @ inv_T(tags[v.tag_id].T_body_tag)
+        T = T_world_cam @ v.T_cam_tag @ inv_T(_placement(body, placements, i, v.tag_id))
         R_wc = T_world_cam[:3, :3]
         sigma = np.maximum(v.sigma_xyz_m, 1e-7)
         omega = R_wc @ np.diag(1.0 / sigma**2) @ R_wc.T
@@ -387,7 +437,7 @@ def fuse_paper(
     cov[3:, 3:] = R.T @ np.linalg.inv(info) @ R
     spread = [np.linalg.norm(so3_log(R.T @ Ri)) for Ri in Rs]
     cov[:3, :3] = np.eye(3) * max(float(np.mean(np.square(spread))), 1e-8)
-    prob = _build(body, views, cameras)
+    prob = _build(body, views, cameras, placements)
     r = prob.residuals(T_world_body)
     return BodyPose(
         body=body.name,

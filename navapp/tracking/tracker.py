@@ -18,8 +18,9 @@ import numpy as np
 
 from navapp.config import CameraModel, Rig
 from navapp.geometry import inv_T, project_points, tag_corners_tag
-from navapp.tracking.body_pose import BodyPose, fuse_joint, fuse_paper
+from navapp.tracking.body_pose import BodyPose, Placement, fuse_joint, fuse_paper
 from navapp.tracking.detect import Roi, TagDetection, TagDetector, make_detector
+from navapp.tracking.motion import BodyMotion, placements, view_offsets_s
 from navapp.tracking.refine import refine_view
 from navapp.tracking.tag_pose import TagView, estimate_tag_pose
 
@@ -144,6 +145,8 @@ class Tracker:
         self.last: dict[str, np.ndarray] = {}
         self.last_seen: dict[str, np.ndarray] = {}  # a lost body's last pose, while coasting
         self.lost_frames: dict[str, int] = dict.fromkeys(rig.bodies, 10**9)
+        # Each body's recent motion: views of free-running cameras are propagated by it.
+        self.motion = {b: BodyMotion() for b in rig.bodies}
         self.refine = refine
         self._refine_bodies: set[str] = set(rig.bodies)
         self._frames_seen = 0
@@ -152,6 +155,25 @@ class Tracker:
         self.last = {}
         self.last_seen = {}
         self.lost_frames = dict.fromkeys(self.rig.bodies, 10**9)
+        for m in self.motion.values():
+            m.reset()
+
+    def _placements(
+        self,
+        body: str,
+        views: list[TagView],
+        timestamp_s: float,
+        capture_times_s: dict[str, float] | None,
+    ) -> tuple[list[Placement] | None, float, np.ndarray | None]:
+        """Where each view's tag was in the body at ``timestamp_s`` (``tracking.motion``;
+        None when every view was taken then, or the body's motion is not known), the
+        views' mean offset from it (s) and the twist they were propagated by."""
+        offsets = view_offsets_s(views, self.cameras, timestamp_s, capture_times_s)
+        if not np.any(offsets):
+            return None, 0.0, None
+        twist = self.motion[body].twist_at(timestamp_s)
+        tags = [self.tag_index[v.tag_id][1] for v in views]
+        return placements(tags, offsets, twist), float(np.mean(offsets)), twist
 
     def _search_plan(self) -> dict[str, SearchPlan]:
         """Per camera: the full frame or windows to search, and coasting windows.
@@ -251,14 +273,18 @@ class Tracker:
             for v in r.views:
                 by_body[self.tag_index[v.tag_id][0]].append(v)
         bodies: dict[str, BodyPose | None] = {}
+        propagated: dict[str, tuple[float, np.ndarray | None]] = {}
         for name, views in by_body.items():
             spec = self.rig.bodies[name]
             if not views:
                 bodies[name] = None
-            elif self.fusion == "joint":
-                bodies[name] = fuse_joint(spec, views, self.cameras, self.last.get(name))
+                continue
+            placed, mean_offset, twist = self._placements(name, views, timestamp_s, capture_times_s)
+            propagated[name] = (mean_offset, twist)
+            if self.fusion == "joint":
+                bodies[name] = fuse_joint(spec, views, self.cameras, self.last.get(name), placed)
             else:
-                bodies[name] = fuse_paper(spec, views, self.cameras)
+                bodies[name] = fuse_paper(spec, views, self.cameras, placed)
             pose = bodies[name]
             if pose is not None and not pose.sigma_translation_mm <= MAX_SIGMA_MM:
                 bodies[name] = None  # seen, but too poorly to navigate by (blur, a sliver)
@@ -266,6 +292,7 @@ class Tracker:
         self.last_seen.update(self.last)
         for n, p in bodies.items():
             self.lost_frames[n] = 0 if p is not None else self.lost_frames[n] + 1
+            self.motion[n].add(timestamp_s, p, *propagated.get(n, (0.0, None)))
         self._refine_bodies = {
             n for n, p in bodies.items() if p is None or p.n_views <= REFINE_MAX_VIEWS
         }
