@@ -20,7 +20,17 @@ from navapp import atomicio
 from navapp.cli_options import add_detector_option
 from navapp.errors import UserError
 
-PRESETS = ("paper", "static", "hard", "noextrinsics", "registration", "coilpivot", "coilhandle")
+PRESETS = (
+    "paper",
+    "static",
+    "hard",
+    "noextrinsics",
+    "registration",
+    "coilpivot",
+    "coilhandle",
+    "unsync",
+    "unsync-sync",
+)
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
