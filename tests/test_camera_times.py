@@ -134,3 +134,48 @@ def test_row_time_round_trip_and_bad_values(rig_dict):
         d["cameras"][0]["row_time_s"] = bad
         with pytest.raises(RigError, match=re.escape("rig.json: cameras[0].row_time_s: expected")):
             rig_from_dict(d)
+
+
+def test_live_recorder_writes_each_cameras_capture_time(tmp_path, rig_dict):
+    import cv2
+
+    from navapp.cameras.live_recording import LiveRecorder
+
+    rig = rig_from_dict(_two_camera_rig(rig_dict))
+    jpeg = cv2.imencode(".jpg", np.full((480, 640), 90, np.uint8))[1].tobytes()
+    rec = LiveRecorder(tmp_path / "live", rig)
+    for i, (t0, t1) in enumerate([(100.000, 100.021), (100.034, 100.052)]):
+        frames = {
+            "cam0": CameraFrame("cam0", t0, jpeg=jpeg),
+            "cam1": CameraFrame("cam1", t1, jpeg=jpeg),
+        }
+        assert rec.offer(FrameSet(i, min(t0, t1), frames))
+    rec.stop()
+    read = Recording.open(tmp_path / "live")
+    assert [f.timestamp_s for f in read.frames] == pytest.approx([0.0, 0.034], abs=1e-6)
+    assert read.frames[0].camera_times_s == pytest.approx({"cam0": 0.0, "cam1": 0.021}, abs=1e-6)
+    assert read.frames[1].camera_times_s == pytest.approx({"cam0": 0.034, "cam1": 0.052}, abs=1e-6)
+
+
+def test_simulated_free_running_cameras_write_their_times(tmp_path):
+    import json
+
+    from navapp.config import load_rig
+    from navapp.sim import simulate
+
+    simulate(tmp_path / "u", "unsync", 2, 1, image_scale=0.2)
+    rec = Recording.open(tmp_path / "u")
+    assert all(c.row_time_s > 0 for c in load_rig(tmp_path / "u" / "rig.json").cameras)
+    truth = [
+        json.loads(x) for x in (tmp_path / "u" / "truth" / "poses.jsonl").read_text().splitlines()
+    ]
+    for info, tr in zip(rec.frames, truth, strict=True):
+        times = info.camera_times_s
+        assert set(times) == {"cam0", "cam1", "cam2"}
+        assert info.timestamp_s == pytest.approx(min(times.values()), abs=1e-6)  # the earliest
+        assert tr["timestamp_s"] == pytest.approx(info.timestamp_s, abs=1e-6)
+        for cam, t in times.items():
+            assert tr["cameras"][cam]["t_s"] == pytest.approx(t, abs=1e-6)
+            assert set(tr["cameras"][cam]) >= {"T_world_head", "T_world_coil", "T_head_coil"}
+    simulate(tmp_path / "s", "unsync-sync", 1, 1, image_scale=0.2)
+    assert (tmp_path / "s" / "frames.csv").read_text().startswith("frame,timestamp_s\n")
