@@ -135,5 +135,6 @@ def test_the_filtered_twist_follows_motion_and_is_none_when_still():
     # is not taken for motion (the 99 % test: about one frame in a hundred).
     assert sum(moved) <= 2
     np.testing.assert_allclose(moving.twist_at(2.0)[3:], [0.08, 0.0, 0.0], atol=1e-2)
-    moving.add(2.0, None)  # lost: its motion is forgotten
-    assert moving.twist_at(2.05) is None
+    moving.add(2.0, None)  # lost for a moment: its motion is kept...
+    np.testing.assert_allclose(moving.twist_at(2.1)[3:], [0.08, 0.0, 0.0], atol=1e-2)
+    assert moving.twist_at(2.5) is None  # ...but not for long

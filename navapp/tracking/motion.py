@@ -32,8 +32,10 @@ ACCEL_M_S2 = 0.3
 ACCEL_RAD_S2 = 3.0
 # The twist of a body just found: nothing known, up to ~1 m/s and ~3 rad/s.
 INITIAL_TWIST_SIGMA = np.array([3.0] * 3 + [1.0] * 3)
-# A gap this long in a body's poses (lost, or frame sets dropped) starts it afresh.
-MAX_GAP_S = 0.2
+# A gap this long in a body's poses (lost, or frame sets dropped) forgets its motion; a
+# shorter one (a coil lost for a few frames mid-move) keeps it (on ``unsync``, 0.2 s
+# against 0.3 s: a +20 mm point p95 in motion of 6.7 against 2.0 mm).
+MAX_GAP_S = 0.3
 # chi-square 99.9 % quantile for 6 degrees of freedom: a pose this far from the
 # prediction is not the motion filtered so far (an IPPE flip, a jolt): the filter restarts.
 CHI2_6DOF_999 = 22.46
@@ -92,9 +94,9 @@ class BodyMotion:
     ) -> None:
         """The body's fused pose at ``t_s``, fitted from views taken ``mean_offset_s``
         after it on average, propagated by ``twist`` (None: not propagated, so the fit
-        is already of about that time); None (not tracked) ends the motion."""
+        is already of about that time). None (not tracked) keeps the motion: a coil lost
+        for a few frames mid-move is found again still moving so (``MAX_GAP_S``)."""
         if pose is None or not np.all(np.isfinite(pose.cov)):
-            self.reset()
             return
         t_views = t_s + mean_offset_s
         T_meas = pose.T_world_body
@@ -138,7 +140,7 @@ class BodyMotion:
         nothing known yet, or no more than a still body's filtered noise would show (99 %
         against the noise-only covariance): a still body is not moved by its noise, while
         a head swaying at 10 mm/s (0.3 mm between free-running cameras) is followed."""
-        if self._t_s is None:
+        if self._t_s is None or t_s - self._t_s > MAX_GAP_S:
             return None
         N = self._N[6:, 6:] + np.eye(6) * 1e-18
         try:
