@@ -31,7 +31,7 @@ def point_speed_mm_s(truth: dict[int, dict]) -> dict[int, float]:
     p = {
         f: transform_points(np.array(truth[f]["T_head_coil"]), POINT_ALONG_COIL_Z_M)
         for f in frames
-        if "T_head_coil" in truth[f]
+        if "T_head_coil" in truth[f] and "timestamp_s" in truth[f]
     }
     out = {}
     for f in p:
