@@ -37,3 +37,28 @@ def test_evaluate_reads_each_pose_with_its_sigma(tmp_path, rig_dict) -> None:
     assert np.isclose(fig.trans_err_mm[0], 6.0)
     j = fig.to_json()
     assert j["overconfident"] == {"beyond_3_sigma": 1, "over_5mm_at_sigma_under_1mm": 1}
+
+
+def test_errors_are_split_into_in_motion_and_still(tmp_path, rig_dict) -> None:
+    """The +20 mm point's true speed in the head decides: over 20 mm/s in motion, under
+    2 mm/s still, between them neither (free-running cameras are judged in motion)."""
+    rig = rig_from_dict(rig_dict)
+    speeds_mm_s = [0.0, 0.0, 0.0, 10.0, 50.0, 50.0, 50.0]  # per frame interval
+    x_mm = np.concatenate([[0.0], np.cumsum(np.array(speeds_mm_s) / 30)])
+    truth, est = [], []
+    for f, x in enumerate(x_mm):
+        T = np.eye(4)
+        T[0, 3] = x / 1000
+        truth.append({"frame": f, "timestamp_s": f / 30, "T_head_coil": T.tolist()})
+        T_est = T.copy()
+        T_est[1, 3] += (0.1 if f < 3 else 1.0) / 1000  # 0.1 mm off while still, 1 mm moving
+        est.append({"frame": f, "T_head_coil": T_est.tolist()})
+    (tmp_path / "truth").mkdir()
+    (tmp_path / "truth" / "poses.jsonl").write_text("".join(json.dumps(t) + "\n" for t in truth))
+    (tmp_path / "poses.jsonl").write_text("".join(json.dumps(e) + "\n" for e in est))
+    fig = RunFigures("p", "apriltag", "joint", len(est))
+    evaluate(tmp_path, tmp_path / "poses.jsonl", fig, rig)
+    # Frames 0-2 still (central differences 0 mm/s), 3 (5 mm/s) neither, 4 (30) to 7 moving.
+    assert np.allclose(fig.p20_still_err_mm, [0.1] * 3)
+    assert np.allclose(fig.p20_moving_err_mm, [1.0] * 4)
+    assert fig.to_json()["point_20mm_moving_mm"]["frames"] == 4
