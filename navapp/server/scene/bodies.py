@@ -29,6 +29,9 @@ GREY = (120, 120, 120)
 BLUE = (60, 140, 255)
 STIM = (255, 120, 0)
 PENDING = (200, 60, 220)  # magenta: no target colour (blue, green, red) and not the stim's
+SCALP_RGB, SCALP_OPACITY = (230, 190, 160), 0.18  # see-through: the brain shows under it
+COIL_RGB, COIL_OPACITY = (60, 60, 70), 0.45  # see-through: the stimulation point under the wings
+AXIS_M = (-0.03, 0.09)  # the drawn coil axis, from behind the coil centre into the head
 
 
 def _wxyz(R: np.ndarray) -> np.ndarray:
@@ -97,8 +100,8 @@ class BodyNodes:
             "/head/mri/scalp",
             a.scalp.vertices,
             a.scalp.faces,
-            color=(230, 190, 160),
-            opacity=0.18,
+            color=SCALP_RGB,
+            opacity=SCALP_OPACITY,
             side="double",
             scale=self._mri_scale,
             cast_shadow=False,
@@ -127,16 +130,15 @@ class BodyNodes:
         for p in parts:
             name = f"/coil/model/{p.name}"
             self.h[name] = s.add_mesh_simple(
-                # see-through, so the stimulation point under the wings stays visible
                 name,
                 p.vertices,
                 p.faces,
-                color=(60, 60, 70),
-                opacity=0.45,
+                color=COIL_RGB,
+                opacity=COIL_OPACITY,
             )
         self.h["/coil/axis"] = s.add_line_segments(
             "/coil/axis",
-            np.array([[[0.0, 0.0, -0.03], [0.0, 0.0, 0.09]]]),
+            np.array([[[0.0, 0.0, AXIS_M[0]], [0.0, 0.0, AXIS_M[1]]]]),
             colors=np.array([[STIM, STIM]], dtype=np.uint8),
             thickness=3.0,
             thickness_units="screen",

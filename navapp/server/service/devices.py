@@ -20,8 +20,9 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import cv2
@@ -46,6 +47,8 @@ from navapp.server.service.views import (
 from navapp.tracking.tracker import Tracker
 
 AXIS_BEHIND_M = 0.03  # the drawn coil axis starts this far behind the coil centre
+FPS_WINDOW = 30  # answered frames the device's frame rate is measured over
+FPS_STALE_S = 2.0  # a device that has sent nothing for this long has no frame rate
 
 
 class DeviceBusyError(UploadError):
@@ -78,6 +81,26 @@ def device_overlay(dev: DeviceCamera, T_cam_head: np.ndarray, st: NavState | Non
     return out
 
 
+def device_scene(st: NavState | None) -> dict:
+    """What moves in the device's 3D scene, in the head frame, from the navigation state
+    the answer is drawn with: the coil (its axis is its +z), the stimulation point, the
+    active target. The page draws them with the frame's own ``T_cam_head``."""
+    if st is None:
+        return {"T_head_coil": None, "stim_head": None, "target_id": None, "on_target": False}
+    return {
+        "T_head_coil": as_list(st.T_head_coil),
+        "stim_head": None if st.stim is None else st.stim.point_head.tolist(),
+        "stim_hit": st.stim is not None and bool(st.stim.hit),
+        "target_id": st.target_id,
+        "on_target": bool(st.on_target),
+    }
+
+
+def is_calibrated(dev: DeviceCamera) -> bool:
+    """Intrinsics from a calibration file, not guessed from a field of view."""
+    return dev.intrinsics.startswith("calibration")
+
+
 @dataclass(frozen=True, eq=False)
 class DeviceView:
     """One tracked device frame: its pose, what it saw, and its overlay."""
@@ -100,10 +123,14 @@ class DeviceView:
     # ``annotate_device`` under the marks; None while the head is not tracked.
     brain: tuple[np.ndarray, np.ndarray] | None = None
     brain_ms: float | None = None
+    camera: DeviceCamera | None = None  # the intrinsics the pose was fitted with
+    scene: dict = field(default_factory=dict)  # device_scene of the same state
 
     def to_json(self) -> dict:
+        cam = self.camera
         return {
             "device": self.device,
+            "camera": None if cam is None else {**cam.to_json(), "calibrated": is_calibrated(cam)},
             "frame": self.index,
             "timestamp_s": self.timestamp_s,
             "tracked": self.T_cam_head is not None,
@@ -113,7 +140,9 @@ class DeviceView:
             "tags": list(self.tags),
             "tags_px": [c.tolist() for c in self.corners_px],
             "residual_px": self.residual_px,
+            "reprojection_px": self.residual_px,
             "overlay": self.overlay,
+            "scene": self.scene,
             "state_frame": self.state_frame,
             "state_source_frame": self.state_source_frame,
             "track_ms": self.track_ms,
@@ -171,6 +200,8 @@ class DeviceTracker:
             1000 * (time.perf_counter() - t0),
             brain,
             brain_ms,
+            self.dev,
+            device_scene(st),
         )
         self.index += 1
         return view
@@ -209,6 +240,7 @@ class DeviceHub:
         self.trackers: dict[str, DeviceTracker] = {}
         self.latest: dict[str, DeviceView] = {}
         self._busy: set[str] = set()
+        self._answered: dict[str, deque[float]] = {}  # session-clock times of answers
         self._brain: BrainOverlay | None = None
         # One thread for every device: each tracker's detector is only ever used by it.
         self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="navapp-device")
@@ -219,6 +251,7 @@ class DeviceHub:
             self._brain = BrainOverlay.from_anatomy(self.app.anatomy)
         self.trackers[name] = DeviceTracker(dev, self.app.rig, self._brain)
         self.latest.pop(name, None)
+        self._answered[name] = deque(maxlen=FPS_WINDOW)
         return dev
 
     async def upload(self, name: str, data: bytes) -> DeviceView:
@@ -239,6 +272,7 @@ class DeviceHub:
             self._busy.discard(name)
         if self.trackers.get(name) is tracker:
             self.latest[name] = view
+            self._answered[name].append(now_s())
             self.app.latency.add("device_overlay", 1000.0 * (now_s() - frame.timestamp_s))
         return view
 
@@ -249,7 +283,17 @@ class DeviceHub:
             d["tracked"] = v is not None and v.T_cam_head is not None
             d["tags"] = [] if v is None else list(v.tags)
             d["residual_px"] = None if v is None else v.residual_px
+            d["reprojection_px"] = d["residual_px"]
+            d["calibrated"] = is_calibrated(self.cameras.device(name))
+            d["fps"] = self.fps(name)
         return out
+
+    def fps(self, name: str) -> float:
+        """Tracked frames answered per second over the last ``FPS_WINDOW``; 0 when idle."""
+        times = self._answered.get(name, ())
+        if len(times) < 2 or now_s() - times[-1] > FPS_STALE_S:
+            return 0.0
+        return (len(times) - 1) / max(times[-1] - times[0], 1e-6)
 
     def close(self) -> None:
         self.pool.shutdown(wait=False, cancel_futures=True)

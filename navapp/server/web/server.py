@@ -6,7 +6,7 @@ TLS, the Host and Origin checks and the access token (``guard.py``: who may talk
 front door). Bad input gets a 4xx JSON answer ``{"error": ...}``; nothing a request does
 can stop tracking (handlers only touch app state on the app's loop, never block it). The
 handlers live by resource: ``pages``, ``targets``, ``session``, ``cameras``,
-``calibration``; ``build_web_app`` lists every route.
+``scene_api`` (what a browser device draws), ``calibration``; ``build_web_app`` lists every route.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from navapp.netaddr import lan_address
 from navapp.server.scene.view import SceneView
 from navapp.server.service.app import NavApp
 from navapp.server.service.devices import DeviceHub
-from navapp.server.web import calibration, cameras, pages, session, targets, viser_proxy
+from navapp.server.web import calibration, cameras, pages, scene_api, session, targets, viser_proxy
 from navapp.server.web.guard import DoorPolicy, guard_middleware
 from navapp.server.web.middleware import errors_middleware, headers_middleware
 from navapp.server.web.request import (
@@ -61,6 +61,7 @@ def build_web_app(
     if app.devices is None:
         app.devices = DeviceHub(app)
     w[DEVICES_KEY] = app.devices
+    w[scene_api.GLB_KEY] = {}
 
     async def on_startup(wa: web.Application) -> None:
         # viser is reached on its private socket, each request carrying the scene secret.
@@ -104,6 +105,8 @@ def build_web_app(
     r.add_get("/api/devices", cameras.list_devices)
     r.add_post("/api/devices", cameras.add_device)
     r.add_get("/api/devices/{name}/frame.jpg", cameras.device_frame)
+    r.add_get("/api/scene/head.glb", scene_api.head_glb)
+    r.add_get("/api/scene/state", scene_api.state)
     r.add_get("/api/recording", session.recording)
     r.add_post("/api/recording/{action}", session.recording)
     r.add_get("/api/calibration", calibration.calibration)

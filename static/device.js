@@ -1,0 +1,358 @@
+// The device page: this browser's camera as one more navapp camera, with the 3D scene
+// drawn by the page itself (three.js) on the very frame each pose belongs to.
+//
+// Each captured frame is kept, uploaded as JPEG and answered with its pose T_cam_head
+// and the intrinsics it was fitted with; the page then draws that frame and the scene
+// seen through that pose in one animation frame, so the brain cannot swim over the
+// video (the video is held until its pose arrives). docs/design.md, "The device page".
+import * as THREE from "three";
+import {GLTFLoader} from "/static/vendor/three/addons/loaders/GLTFLoader.js";
+import {columnMajor, projectionMatrix, viewMatrix} from "/static/device_camera.js";
+
+const $ = (id) => document.getElementById(id);
+const video = $("video");
+const params = new URLSearchParams(location.search);
+const STATS_N = 60;  // frames the latencies and the frame rate are measured over
+const REPROJECTION_WARN_PX = 2;
+const STIM_RADIUS_M = 0.0035;  // as the 3D view's
+const TARGET_RADIUS_M = 0.003;
+
+// ---- secure context ---------------------------------------------------------------------
+function needsHttps(why) {
+  const url = `https://${location.host}${location.pathname}`;
+  $("https-why").textContent = why;
+  const a = $("https-link");
+  a.href = url;
+  a.textContent = url;
+  $("needs-https").hidden = false;
+}
+
+// ---- the scene ----------------------------------------------------------------------------
+function rgb(c) { return new THREE.Color(c[0] / 255, c[1] / 255, c[2] / 255); }
+
+class DeviceScene {
+  constructor() {
+    this.scene = new THREE.Scene();
+    this.camera = new THREE.PerspectiveCamera();
+    this.camera.matrixAutoUpdate = false;
+    this.scene.add(new THREE.AmbientLight(0xffffff, 0.7));
+    this.light = new THREE.DirectionalLight(0xffffff, 1.4);  // at the device: lit as seen
+    this.scene.add(this.light, this.light.target);
+    this.mri = new THREE.Group();  // cortex and scalp: T_head_mri
+    this.coil = new THREE.Group();  // coil and its axis: T_head_coil
+    this.targets = new THREE.Group();
+    for (const g of [this.mri, this.coil]) { g.matrixAutoUpdate = false; g.visible = false; }
+    this.scene.add(this.mri, this.coil, this.targets);
+    this.stim = this.marker(STIM_RADIUS_M, [255, 120, 0]);
+    this.pending = this.marker(TARGET_RADIUS_M, [200, 60, 220]);
+    this.style = null;
+  }
+
+  marker(radius, colour) {
+    // Marks are drawn last and through the cortex: a stimulation point is on its surface.
+    const m = new THREE.Mesh(new THREE.SphereGeometry(radius, 20, 12),
+      new THREE.MeshBasicMaterial({color: rgb(colour), depthTest: false}));
+    m.renderOrder = 10;
+    m.visible = false;
+    this.scene.add(m);
+    return m;
+  }
+
+  async load() {
+    const gltf = await new GLTFLoader().loadAsync("/api/scene/head.glb");
+    const nodes = [];
+    gltf.scene.traverse((o) => { if (o.isMesh) nodes.push(o); });
+    for (const o of nodes) {
+      o.updateMatrixWorld(true);
+      const geom = o.geometry.clone().applyMatrix4(o.matrixWorld);
+      const mesh = new THREE.Mesh(geom, this.material(o.name));
+      mesh.name = o.name;
+      if (o.name === "scalp") mesh.renderOrder = 2;
+      (o.name.startsWith("coil_") ? this.coil : this.mri).add(mesh);
+    }
+    return this;
+  }
+
+  material(name) {
+    if (name === "cortex") return new THREE.MeshLambertMaterial({vertexColors: true});
+    const s = this.style || {scalp: {rgb: [230, 190, 160], opacity: 0.18}, coil: {rgb: [60, 60, 70], opacity: 0.45}};
+    const part = name === "scalp" ? s.scalp : s.coil;
+    return new THREE.MeshLambertMaterial({color: rgb(part.rgb), transparent: true, opacity: part.opacity,
+      side: THREE.DoubleSide, depthWrite: false});
+  }
+
+  // The slow state (GET /api/scene/state): registration, targets, pending target.
+  setState(st) {
+    this.style = st.style;
+    this.mri.matrix.fromArray(columnMajor(st.T_head_mri));
+    this.mri.matrixWorldNeedsUpdate = true;
+    this.mri.visible = true;
+    if (!this.axis) {
+      const [a, b] = st.axis_m;
+      const geom = new THREE.BufferGeometry().setFromPoints([new THREE.Vector3(0, 0, a), new THREE.Vector3(0, 0, b)]);
+      this.axis = new THREE.Line(geom, new THREE.LineBasicMaterial({color: rgb([255, 220, 0])}));
+      this.coil.add(this.axis);
+    }
+    this.targets.clear();
+    this.targetList = st.targets;
+    for (const t of st.targets) {
+      const m = new THREE.Mesh(new THREE.SphereGeometry(TARGET_RADIUS_M, 16, 10),
+        new THREE.MeshBasicMaterial({color: rgb(t.active ? st.style.active : st.style.target), depthTest: false}));
+      m.renderOrder = 9;
+      m.position.fromArray(t.point_head);
+      this.targets.add(m);
+    }
+    this.pending.visible = st.pending_head !== null;
+    if (st.pending_head) this.pending.position.fromArray(st.pending_head);
+  }
+
+  // One frame's moving parts (the upload's answer), in the head frame.
+  setFrame(scene) {
+    this.coil.visible = Boolean(scene.T_head_coil);
+    if (scene.T_head_coil) {
+      this.coil.matrix.fromArray(columnMajor(scene.T_head_coil));
+      this.coil.matrixWorldNeedsUpdate = true;
+    }
+    this.stim.visible = Boolean(scene.stim_head);
+    if (scene.stim_head) this.stim.position.fromArray(scene.stim_head);
+  }
+
+  // The device camera: its pose and its intrinsics, exactly (device_camera.js).
+  setCamera(T_cam_head, K, width, height) {
+    const view = new THREE.Matrix4().fromArray(viewMatrix(T_cam_head));
+    this.camera.matrix.copy(view).invert();
+    this.camera.matrixWorldNeedsUpdate = true;
+    this.camera.projectionMatrix.fromArray(projectionMatrix(K, width, height));
+    this.camera.projectionMatrixInverse.copy(this.camera.projectionMatrix).invert();
+    this.light.position.setFromMatrixPosition(this.camera.matrix);
+    this.light.target.position.set(0, 0, 0);
+  }
+}
+
+// ---- latencies and rate -------------------------------------------------------------------
+class Samples {
+  constructor(n) { this.n = n; this.v = []; }
+  add(x) { this.v.push(x); if (this.v.length > this.n) this.v.shift(); }
+  quantile(q) {
+    if (!this.v.length) return null;
+    const s = [...this.v].sort((a, b) => a - b);
+    return s[Math.min(s.length - 1, Math.floor(q * s.length))];
+  }
+}
+
+// ---- the page -----------------------------------------------------------------------------
+const page = {
+  mode: params.get("mode") === "side" ? "side" : "overlay",
+  device: null,  // the answer of POST /api/devices
+  shown: null,  // {bitmap, answer, arrived}: the frame drawn now
+  next: null,  // the newest answered frame, drawn at the next animation frame
+  lastPose: null,  // the last answered frame whose head was tracked
+  paused: false,
+  uploadToPose: new Samples(STATS_N),
+  poseToDraw: new Samples(STATS_N),
+  drawTimes: [],
+};
+window.navappDevice = page;  // for the tests and for a look from the console
+
+function fitFrames() {
+  const w = page.shown ? page.shown.bitmap.width : 16, h = page.shown ? page.shown.bitmap.height : 9;
+  for (const [pane, frame] of [["video-pane", "video-frame"], ["scene-pane", "scene-frame"]]) {
+    const box = $(pane).getBoundingClientRect();
+    const s = Math.min(box.width / w, box.height / h);
+    $(frame).style.width = `${Math.floor(w * s)}px`;
+    $(frame).style.height = `${Math.floor(h * s)}px`;
+  }
+}
+
+function setMode(mode) {
+  page.mode = mode;
+  document.body.classList.toggle("overlay", mode === "overlay");
+  document.body.classList.toggle("side", mode === "side");
+  const b = $("mode");
+  b.textContent = mode === "overlay" ? "Side by side" : "Overlay";
+  b.setAttribute("aria-pressed", String(mode === "side"));
+  requestAnimationFrame(fitFrames);
+}
+
+function warnings(answer) {
+  const out = [];
+  const cam = answer && answer.camera;
+  if (cam && !cam.calibrated) out.push(["caution", "UNCALIBRATED camera: field-of-view guess"]);
+  if (answer && !answer.tracked) {
+    out.push(["bad", page.lastPose ? "HEAD TAGS LOST: last pose shown in grey" : "HEAD TAGS NOT IN VIEW"]);
+  } else if (answer && answer.reprojection_px !== null && answer.reprojection_px > REPROJECTION_WARN_PX) {
+    out.push(["caution", `head tags reprojection ${answer.reprojection_px.toFixed(1)} px (> ${REPROJECTION_WARN_PX} px)`]);
+  }
+  const box = $("warnings");
+  box.replaceChildren(...out.map(([cls, text]) => Object.assign(document.createElement("div"), {className: cls, textContent: text})));
+  box.dataset.warnings = out.map(([cls]) => cls).join(" ");
+}
+
+function statsText() {
+  const f = (s, q) => { const v = s.quantile(q); return v === null ? "—" : v.toFixed(0); };
+  const t = page.drawTimes;
+  const fps = t.length > 1 ? (1000 * (t.length - 1)) / (t[t.length - 1] - t[0]) : 0;
+  page.fps = fps;
+  const a = page.shown && page.shown.answer;
+  const rep = a && a.reprojection_px !== null ? `reprojection ${a.reprojection_px.toFixed(2)} px` : "reprojection —";
+  return `upload→pose ${f(page.uploadToPose, 0.5)} ms (p95 ${f(page.uploadToPose, 0.95)}) · ` +
+    `pose→draw ${f(page.poseToDraw, 0.5)} ms (p95 ${f(page.poseToDraw, 0.95)}) · ${fps.toFixed(1)} fps · ${rep}`;
+}
+
+function drawImage(bitmap) {
+  const c = $("image");
+  if (c.width !== bitmap.width || c.height !== bitmap.height) {
+    c.width = bitmap.width; c.height = bitmap.height;
+    for (const id of ["marks"]) { $(id).width = bitmap.width; $(id).height = bitmap.height; }
+    fitFrames();
+  }
+  c.getContext("2d").drawImage(bitmap, 0, 0);
+}
+
+// The side-by-side image's marks: tag outlines, stimulation point and target (the server's
+// projection of the same state with the device's full lens model).
+function drawMarks(a) {
+  const c = $("marks");
+  const g = c.getContext("2d");
+  g.clearRect(0, 0, c.width, c.height);
+  const lw = Math.max(2, c.width / 320);
+  g.lineWidth = lw;
+  g.strokeStyle = "rgb(40,200,90)";
+  for (const q of a.tags_px) {
+    g.beginPath(); q.forEach(([x, y], i) => (i ? g.lineTo(x, y) : g.moveTo(x, y))); g.closePath(); g.stroke();
+  }
+  const o = a.overlay || {};
+  for (const [key, col] of [["stim_px", "rgb(255,120,0)"], ["target_px", "rgb(60,140,255)"]]) {
+    if (!o[key]) continue;
+    const [x, y] = o[key];
+    g.strokeStyle = col;
+    g.beginPath(); g.arc(x, y, 5 * lw, 0, 2 * Math.PI); g.stroke();
+    g.beginPath(); g.moveTo(x - 8 * lw, y); g.lineTo(x + 8 * lw, y); g.moveTo(x, y - 8 * lw); g.lineTo(x, y + 8 * lw); g.stroke();
+  }
+}
+
+function makeRenderer(canvas, transparent) {
+  const r = new THREE.WebGLRenderer({canvas, alpha: transparent, antialias: true, preserveDrawingBuffer: true});
+  r.setPixelRatio(1);
+  r.setClearColor(transparent ? 0x000000 : 0x111111, transparent ? 0 : 1);
+  return r;
+}
+
+function render(sc, renderers) {
+  const next = page.next;
+  page.next = null;
+  const old = page.shown;
+  page.shown = next;
+  if (old && old.bitmap !== next.bitmap) old.bitmap.close();
+  const a = next.answer;
+  drawImage(next.bitmap);
+  if (a.tracked) page.lastPose = next;
+  const posed = a.tracked ? next : page.lastPose;
+  $("views").classList.toggle("lost", !a.tracked);
+  const cam = a.camera;
+  if (posed && sc) {
+    const pa = posed.answer;
+    sc.setFrame(pa.scene);
+    sc.setCamera(pa.T_cam_head, pa.camera.K, pa.camera.width, pa.camera.height);
+  }
+  const r = page.mode === "overlay" ? renderers.overlay : renderers.side;
+  r.setSize(cam.width, cam.height, false);
+  if (posed && sc) r.render(sc.scene, sc.camera); else r.clear();
+  if (page.mode === "side") drawMarks(a); else $("marks").getContext("2d").clearRect(0, 0, 1e5, 1e5);
+  const now = performance.now();
+  page.poseToDraw.add(now - next.arrived);
+  page.drawTimes.push(now);
+  if (page.drawTimes.length > STATS_N) page.drawTimes.shift();
+  page.drawn = {frame: a.frame, tracked: a.tracked, posed_frame: posed ? posed.answer.frame : null,
+    T_cam_head: posed ? posed.answer.T_cam_head : null, scene: posed ? posed.answer.scene : null,
+    camera: cam, mode: page.mode};
+  warnings(a);
+  $("stats").textContent = statsText();
+}
+
+async function setUp(width, height) {
+  const body = {name: $("name").value.trim(), width, height, hfov_deg: Number($("hfov").value)};
+  page.device = await navapp.json("/api/devices", {method: "POST", body: JSON.stringify(body)});
+  navapp.say(`device ${page.device.name}: ${page.device.width}x${page.device.height}, intrinsics ${page.device.intrinsics}`);
+}
+
+// One frame: capture, upload, keep it with its answer for the next animation frame.
+async function step(encoder) {
+  const bitmap = await createImageBitmap(video);
+  const {width, height} = bitmap;
+  if (!page.device || page.device.width !== width || page.device.height !== height) {
+    await setUp(width, height);  // the fake camera's real size, or a rotated device
+  }
+  encoder.width = width; encoder.height = height;
+  encoder.getContext("2d").drawImage(bitmap, 0, 0);
+  const blob = await new Promise((done) => encoder.toBlob(done, "image/jpeg", 0.85));
+  const t0 = performance.now();
+  const r = await fetch(`/api/cameras/${encodeURIComponent(page.device.name)}/upload`,
+    {method: "POST", body: blob, headers: {"Content-Type": "image/jpeg"}});
+  const answer = await r.json();
+  const arrived = performance.now();
+  if (!r.ok) {
+    bitmap.close();
+    if (r.status !== 429) navapp.say(`refused: ${answer.error}`, true);
+    if (r.status === 400 && /set up for/.test(answer.error)) page.device = null;
+    return;
+  }
+  page.uploadToPose.add(arrived - t0);
+  if (page.next) page.next.bitmap.close();  // never drawn: a newer frame replaces it
+  page.next = {bitmap, answer, arrived};
+}
+
+async function start() {
+  if (!window.isSecureContext || !navigator.mediaDevices || !navigator.mediaDevices.getUserMedia) {
+    needsHttps(`This page was opened over plain http (${location.origin}), so the browser gives it no camera.`);
+    return;
+  }
+  try {
+    video.srcObject = await navigator.mediaDevices.getUserMedia(
+      {video: {facingMode: "environment", width: 1280, height: 720}, audio: false});
+    await video.play();
+  } catch (e) {
+    if (e.name === "SecurityError") {
+      needsHttps(`The browser refused the camera to this page (${e.message || e.name}).`);
+    } else {
+      navapp.say(`camera not started: ${e.name === "NotAllowedError" ? "permission refused: allow the camera for this site" : e.message || e}`, true);
+    }
+    return;
+  }
+  document.body.classList.add("running");  // the set-up fields give their room to the view
+  requestAnimationFrame(fitFrames);
+  const encoder = document.createElement("canvas");
+  const loop = async () => {
+    if (!page.paused) {
+      try { await step(encoder); } catch (e) { navapp.say(`upload failed: ${e.message || e}`, true); }
+    }
+    setTimeout(loop, page.paused ? 100 : 0);
+  };
+  loop();
+}
+
+async function main() {
+  const sc = await new DeviceScene().load().catch((e) => { navapp.say(`3D scene not loaded: ${e.message}`, true); return null; });
+  page.scene = sc;
+  const renderers = {overlay: makeRenderer($("gl-overlay"), true), side: makeRenderer($("gl-side"), false)};
+  const refreshState = async () => {
+    try { if (sc) sc.setState(await navapp.json("/api/scene/state")); } catch (e) { /* shown by the status line */ }
+  };
+  await refreshState();
+  setInterval(refreshState, 1000);
+  const tick = () => {
+    if (page.next && !page.paused) render(sc, renderers);
+    requestAnimationFrame(tick);
+  };
+  requestAnimationFrame(tick);
+  setMode(page.mode);
+  $("mode").onclick = () => setMode(page.mode === "overlay" ? "side" : "overlay");
+  addEventListener("resize", fitFrames);
+  $("start").onclick = start;
+  if (params.get("autostart") === "1") start();
+}
+
+if (!window.isSecureContext || !navigator.mediaDevices) {
+  needsHttps(`This page was opened over plain http (${location.origin}), so the browser gives it no camera.`);
+}
+main();
