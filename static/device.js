@@ -28,7 +28,8 @@ function needsHttps(why) {
 }
 
 // ---- the scene ----------------------------------------------------------------------------
-function rgb(c) { return new THREE.Color(c[0] / 255, c[1] / 255, c[2] / 255); }
+// navapp's colours are sRGB bytes, as on every other page.
+function rgb(c) { return new THREE.Color().setRGB(c[0] / 255, c[1] / 255, c[2] / 255, THREE.SRGBColorSpace); }
 
 class DeviceScene {
   constructor() {
@@ -49,9 +50,10 @@ class DeviceScene {
   }
 
   marker(radius, colour) {
-    // Marks are drawn last and through the cortex: a stimulation point is on its surface.
+    // Marks are drawn last (transparent pass), over the cortex they lie on and over the
+    // see-through scalp and coil: the stimulation point under the wings stays visible.
     const m = new THREE.Mesh(new THREE.SphereGeometry(radius, 20, 12),
-      new THREE.MeshBasicMaterial({color: rgb(colour), depthTest: false}));
+      new THREE.MeshBasicMaterial({color: rgb(colour), depthTest: false, transparent: true}));
     m.renderOrder = 10;
     m.visible = false;
     this.scene.add(m);
@@ -97,7 +99,7 @@ class DeviceScene {
     this.targetList = st.targets;
     for (const t of st.targets) {
       const m = new THREE.Mesh(new THREE.SphereGeometry(TARGET_RADIUS_M, 16, 10),
-        new THREE.MeshBasicMaterial({color: rgb(t.active ? st.style.active : st.style.target), depthTest: false}));
+        new THREE.MeshBasicMaterial({color: rgb(t.active ? st.style.active : st.style.target), depthTest: false, transparent: true}));
       m.renderOrder = 9;
       m.position.fromArray(t.point_head);
       this.targets.add(m);
@@ -171,7 +173,7 @@ function setMode(mode) {
   const b = $("mode");
   b.textContent = mode === "overlay" ? "Side by side" : "Overlay";
   b.setAttribute("aria-pressed", String(mode === "side"));
-  requestAnimationFrame(fitFrames);
+  requestAnimationFrame(() => { fitFrames(); if (page.redraw) page.redraw(); });
 }
 
 function warnings(answer) {
@@ -238,9 +240,7 @@ function makeRenderer(canvas, transparent) {
   return r;
 }
 
-function render(sc, renderers) {
-  const next = page.next;
-  page.next = null;
+function render(sc, renderers, next) {
   const old = page.shown;
   page.shown = next;
   if (old && old.bitmap !== next.bitmap) old.bitmap.close();
@@ -259,13 +259,15 @@ function render(sc, renderers) {
   r.setSize(cam.width, cam.height, false);
   if (posed && sc) r.render(sc.scene, sc.camera); else r.clear();
   if (page.mode === "side") drawMarks(a); else $("marks").getContext("2d").clearRect(0, 0, 1e5, 1e5);
-  const now = performance.now();
-  page.poseToDraw.add(now - next.arrived);
-  page.drawTimes.push(now);
-  if (page.drawTimes.length > STATS_N) page.drawTimes.shift();
+  if (next !== old) {  // a new frame, not a redraw
+    const now = performance.now();
+    page.poseToDraw.add(now - next.arrived);
+    page.drawTimes.push(now);
+    if (page.drawTimes.length > STATS_N) page.drawTimes.shift();
+  }
   page.drawn = {frame: a.frame, tracked: a.tracked, posed_frame: posed ? posed.answer.frame : null,
     T_cam_head: posed ? posed.answer.T_cam_head : null, scene: posed ? posed.answer.scene : null,
-    camera: cam, mode: page.mode};
+    camera: cam, mode: page.mode, reprojection_px: a.reprojection_px};
   warnings(a);
   $("stats").textContent = statsText();
 }
@@ -340,8 +342,15 @@ async function main() {
   };
   await refreshState();
   setInterval(refreshState, 1000);
+  page.redraw = () => {  // the shown frame again (after a change of mode or of the scene)
+    if (page.shown) render(sc, renderers, page.shown);
+  };
   const tick = () => {
-    if (page.next && !page.paused) render(sc, renderers);
+    if (page.next && !page.paused) {
+      const next = page.next;
+      page.next = null;
+      render(sc, renderers, next);
+    }
     requestAnimationFrame(tick);
   };
   requestAnimationFrame(tick);
