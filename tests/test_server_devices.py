@@ -302,3 +302,75 @@ def test_device_overlay_paints_the_brain_from_the_device_pose(service, devices) 
     )
     assert max(centroid_px) < 3.0
     assert min(iou) > 0.85  # speed is for benchmarks/bench_server_latency.py, not a test
+
+
+def test_device_answer_carries_its_camera_and_head_frame_scene(service, devices) -> None:
+    """What the device page draws a frame with comes in that frame's answer: the pose, the
+    intrinsics it was fitted with, and the coil and stimulation point in the head frame."""
+    _, server = service
+    _, jpegs, _ = devices
+    _, tablet = call(server, "/api/devices", {"name": "tablet", "width": 640, "height": 360})
+    call(server, "/api/devices", {"name": "phone", "width": 360, "height": 480})
+    answers = []
+    for f in FRAMES:
+        for name in ("tablet", "phone"):
+            code, v = call(server, f"/api/cameras/{name}/upload", jpegs[name, f], "POST")
+            assert code == 200, v
+            answers.append(v)
+    for v in answers:
+        cam = v["camera"]
+        assert cam["calibrated"] is (v["device"] == "phone")
+        assert (cam["width"], cam["height"]) == (
+            (640, 360) if v["device"] == "tablet" else (360, 480)
+        )
+        assert v["tracked"] and v["reprojection_px"] == v["residual_px"] < 2
+        sc = v["scene"]
+        assert set(sc) >= {"T_head_coil", "stim_head", "target_id", "on_target"}
+    assert answers[0]["camera"]["K"] == tablet["K"]
+    # The scene is the state the 2D marks were drawn from: the same stimulation point.
+    v = next(v for v in answers if v["device"] == "tablet" and v["scene"]["stim_head"])
+    K = np.array(v["camera"]["K"])
+    uv = project_points(
+        K, np.zeros(5), np.array(v["T_cam_head"]), np.array(v["scene"]["stim_head"])
+    )
+    assert np.allclose(uv, v["overlay"]["stim_px"], atol=1e-6)
+    code, st = call(server, "/api/status")
+    for name, calibrated in (("tablet", False), ("phone", True)):
+        d = st["devices"][name]
+        assert d["tracked"] and d["calibrated"] is calibrated and d["reprojection_px"] < 2
+        assert d["fps"] > 0  # three answers, none two seconds old
+
+
+def test_scene_for_devices_is_the_3d_view_s(service) -> None:
+    """``/api/scene/head.glb`` holds the 3D view's own cortex (its sulcal shading), scalp
+    and coil; ``/api/scene/state`` the registration and the targets in the head frame."""
+    import io
+
+    import trimesh
+
+    from navapp.server.scene.bodies import brain_mesh
+
+    _, server = service
+    app = server.app
+    code, glb = call(server, "/api/scene/head.glb")
+    assert code == 200
+    scene = trimesh.load(io.BytesIO(glb), file_type="glb")
+    assert {"cortex", "scalp", "coil_wing_left", "coil_handle"} <= set(scene.geometry)
+    a = app.anatomy
+    cortex = scene.geometry["cortex"]
+    assert np.allclose(cortex.vertices, a.cortex.vertices, atol=1e-6)
+    want = brain_mesh(a.cortex.vertices, a.cortex.faces, a.cortex_sulc).visual.vertex_colors
+    assert np.array_equal(cortex.visual.vertex_colors, want)
+    assert len(np.unique(want[:, 0])) > 20  # shaded, not one grey
+    code, again = call(server, "/api/scene/head.glb")
+    assert again == glb
+    code, st = call(server, "/api/scene/state")
+    assert code == 200
+    assert np.allclose(st["T_head_mri"], app.navigator.T_head_mri)
+    assert [t["id"] for t in st["targets"]] == list(app.targets)
+    for t in st["targets"]:
+        th = app.targets[t["id"]].in_head(app.navigator.T_head_mri)
+        assert np.allclose(t["point_head"], th.point_head) and t["active"] == (
+            t["id"] == app.active_id
+        )
+    assert st["style"]["scalp"]["opacity"] < 0.5
