@@ -105,6 +105,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         igtl_host=args.igtl_host,
         session_dir=args.session,
         lab=lab_options(args),
+        device=args.device,
     )
 
 
@@ -277,6 +278,12 @@ def build_parser() -> argparse.ArgumentParser:
         "it exists (default: a fresh temporary folder)",
     )
     _add_lab_options(d)
+    d.add_argument(
+        "--device",
+        choices=("sim",),
+        help="sim: a simulated handheld camera moving around the head, for the device page "
+        "(/camera?source=sim) without a phone",
+    )
     d.set_defaults(func=_cmd_demo)
 
     r = sub.add_parser("run", help="run the system on the cameras of a site configuration")

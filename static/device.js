@@ -278,9 +278,19 @@ async function setUp(width, height) {
   navapp.say(`device ${page.device.name}: ${page.device.width}x${page.device.height}, intrinsics ${page.device.intrinsics}`);
 }
 
+// The demo's simulated handheld (navapp demo --device sim) instead of this device's camera.
+const SIM = params.get("source") === "sim";
+
+async function capture() {
+  if (!SIM) return createImageBitmap(video);
+  const r = await fetch("/api/sim/handheld.jpg");
+  if (!r.ok) throw new Error((await r.json()).error);
+  return createImageBitmap(await r.blob());
+}
+
 // One frame: capture, upload, keep it with its answer for the next animation frame.
 async function step(encoder) {
-  const bitmap = await createImageBitmap(video);
+  const bitmap = await capture();
   const {width, height} = bitmap;
   if (!page.device || page.device.width !== width || page.device.height !== height) {
     await setUp(width, height);  // the fake camera's real size, or a rotated device
@@ -305,6 +315,7 @@ async function step(encoder) {
 }
 
 async function start() {
+  if (SIM) { run(); return; }
   if (!window.isSecureContext || !navigator.mediaDevices || !navigator.mediaDevices.getUserMedia) {
     needsHttps(`This page was opened over plain http (${location.origin}), so the browser gives it no camera.`);
     return;
@@ -321,14 +332,19 @@ async function start() {
     }
     return;
   }
+  run();
+}
+
+function run() {
   document.body.classList.add("running");  // the set-up fields give their room to the view
   requestAnimationFrame(fitFrames);
   const encoder = document.createElement("canvas");
   const loop = async () => {
+    let wait = page.paused ? 100 : 0;
     if (!page.paused) {
-      try { await step(encoder); } catch (e) { navapp.say(`upload failed: ${e.message || e}`, true); }
+      try { await step(encoder); } catch (e) { navapp.say(`upload failed: ${e.message || e}`, true); wait = 500; }
     }
-    setTimeout(loop, page.paused ? 100 : 0);
+    setTimeout(loop, wait);
   };
   loop();
 }
@@ -361,7 +377,8 @@ async function main() {
   if (params.get("autostart") === "1") start();
 }
 
-if (!window.isSecureContext || !navigator.mediaDevices) {
+if (SIM) $("name").value = "handheld";
+else if (!window.isSecureContext || !navigator.mediaDevices) {
   needsHttps(`This page was opened over plain http (${location.origin}), so the browser gives it no camera.`);
 }
 main();

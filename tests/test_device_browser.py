@@ -19,7 +19,7 @@ import pytest
 from navapp.devtools import CHROMIUM, chromium, start_demo
 from navapp.geometry import inv_T, look_at_T_world_cam, project_points, transform_points
 from navapp.server.service.loop_thread import wait_until
-from navapp.sim.handheld import HandheldPath, SimHandheld, write_y4m
+from navapp.sim.handheld import HandheldFeed, HandheldPath, SimHandheld, write_y4m
 
 pytestmark = [
     pytest.mark.slow,
@@ -44,7 +44,9 @@ def clip(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def demo(clip):
-    th, server = start_demo(image_scale=1 / 3, allow_hosts=(INSECURE_HOST,))
+    th, server = start_demo(
+        image_scale=1 / 3, allow_hosts=(INSECURE_HOST,), handheld=HandheldFeed(seed=1)
+    )
     from playwright.sync_api import sync_playwright
 
     pw = sync_playwright().start()
@@ -265,5 +267,23 @@ def test_plain_http_page_says_the_camera_needs_https(demo) -> None:
         assert "The camera needs https" in text
         assert f"https://{INSECURE_HOST}:{server.port}/camera" in text
         assert page.locator("#needs-https img").evaluate("(i) => i.complete && i.naturalWidth > 0")
+    finally:
+        page.close()
+
+
+def test_simulated_handheld_goes_through_the_device_path(demo) -> None:
+    """``navapp demo --device sim``: the page takes the demo's handheld frames for its
+    camera, uploads them, and they are tracked as a device's."""
+    server, browser = demo
+    page = browser.new_page(viewport={"width": 844, "height": 390})
+    page.set_default_timeout(TIMEOUT_MS)
+    try:
+        page.goto(f"http://127.0.0.1:{server.port}/camera?source=sim&autostart=1")
+        page.wait_for_function(
+            "window.navappDevice && navappDevice.drawn && navappDevice.drawn.tracked"
+        )
+        dev = server.app.devices.status()["handheld"]
+        assert dev["frames"] > 0 and not dev["calibrated"]
+        assert server.handheld.step >= dev["frames"]
     finally:
         page.close()

@@ -314,6 +314,7 @@ def makers(server: Server) -> dict[tuple[str, str], Maker]:
         ("GET", "/api/devices/{name}/frame.jpg"): get(
             lambda rng: f"/api/devices/{rng.choice([DEVICE['name'], 'ghost', 'cam0'])}/frame.jpg"
         ),
+        ("GET", "/api/sim/handheld.jpg"): get(pick("/api/sim/handheld.jpg")),
         ("GET", "/api/scene/head.glb"): get(pick("/api/scene/head.glb")),
         ("GET", "/api/scene/state"): get(pick("/api/scene/state", "/api/scene/state?x=1")),
         ("GET", "/api/recording"): get(pick("/api/recording")),

@@ -374,3 +374,5 @@ def test_scene_for_devices_is_the_3d_view_s(service) -> None:
             t["id"] == app.active_id
         )
     assert st["style"]["scalp"]["opacity"] < 0.5
+    code, body = call(server, "/api/sim/handheld.jpg")
+    assert code == 404 and "--device sim" in body["error"]

@@ -135,6 +135,7 @@ def make_server(
     cert_dir: Path,
     device_calibrations: dict[str, str] | None = None,
     allow_hosts: tuple[str, ...] = (),
+    handheld: Any = None,
 ) -> Server:
     """Localhost needs no token; any other interface does (printed in the URL)."""
     token = None if is_loopback(host) else new_token()
@@ -147,6 +148,7 @@ def make_server(
         tls=ctx,
         device_calibrations=device_calibrations,
         allow_hosts=allow_hosts,
+        handheld=handheld,
     )
 
 
@@ -159,13 +161,23 @@ def run_demo(
     allow_hosts: tuple[str, ...] = (),
     igtl_host: str | None = None,
     lab: LabOptions | None = None,
+    device: str | None = None,
     **kw: Any,
 ) -> int:
     app = demo_app(**kw)
-    server = make_server(app, host, port, tls, Path.home() / ".navapp", allow_hosts=allow_hosts)
+    handheld = None
+    if device == "sim":  # a handheld camera for the device page, without a phone
+        from navapp.sim.handheld import HandheldFeed
+
+        handheld = HandheldFeed(seed=kw.get("seed", 1))
+    server = make_server(
+        app, host, port, tls, Path.home() / ".navapp", allow_hosts=allow_hosts, handheld=handheld
+    )
     streams = StreamHub.for_server(server, unity_port, igtl_port, igtl_host)
     cams = ", ".join(f"{c.name} {c.width}x{c.height}" for c in app.rig.cameras)
     banner = f"navapp demo: simulated rig ({cams}) at {app.source.fps:.0f} fps"
+    if handheld is not None:
+        banner += "\nnavapp demo: simulated handheld on /camera?source=sim&autostart=1"
     asyncio.run(serve_forever(server, banner, streams, _lab(app, lab)))
     return 0
 

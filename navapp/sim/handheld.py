@@ -1,7 +1,7 @@
 """A simulated handheld camera (a tablet in the clinician's hand) moving around the head,
-for the device page without a phone: ``navapp demo --device sim`` feeds its frames
-through the device upload path, and the browser test plays them as Chromium's fake
-camera (``write_y4m``).
+for the device page without a phone: with ``navapp demo --device sim`` the page takes its
+frames from the demo (``HandheldFeed``) instead of a camera and uploads them through the
+device path, and the browser test plays them as Chromium's fake camera (``write_y4m``).
 
 The handheld sweeps an arc of ``HandheldPath.views`` viewpoints in front of the head, back
 and forth, one viewpoint a frame. Each viewpoint is one more camera of a ``SimScene`` with
@@ -11,6 +11,7 @@ true device pose of every frame is known (``T_cam_head``).
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -78,20 +79,47 @@ class SimHandheld:
         k = frame % (2 * n - 2)
         return k if k < n else 2 * n - 2 - k
 
-    def camera(self, frame: int) -> CameraModel:
-        return self.scene.rig.cameras[self.view(frame)]
+    def camera(self, frame: int, step: int | None = None) -> CameraModel:
+        """The handheld camera at ``step`` of its sweep (default: ``frame``)."""
+        return self.scene.rig.cameras[self.view(frame if step is None else step)]
 
-    def render(self, frame: int) -> np.ndarray:
-        """uint8 BGR image of the handheld at ``frame`` (the head and coil at that frame)."""
-        return self.scene.render_camera(frame, self.camera(frame).name)
+    def render(self, frame: int, step: int | None = None) -> np.ndarray:
+        """uint8 BGR image of the handheld at ``step`` of its sweep, the head and coil as at
+        ``frame`` of the demo's clip."""
+        return self.scene.render_camera(frame, self.camera(frame, step).name)
 
-    def T_cam_head(self, frame: int) -> np.ndarray:
-        """The true device pose at ``frame``: the head in the handheld camera."""
+    def T_cam_head(self, frame: int, step: int | None = None) -> np.ndarray:
+        """The true device pose: the head at ``frame`` in the handheld camera at ``step``."""
         T_world_head = self.scene.state(frame).T_world_body["head"]
-        return inv_T(self.camera(frame).T_world_cam) @ T_world_head
+        return inv_T(self.camera(frame, step).T_world_cam) @ T_world_head
 
     def close(self) -> None:
         self.scene.close()
+
+
+class HandheldFeed:
+    """The simulated handheld as the demo serves it to a device page (``/camera?source=sim``):
+    each call is the next step of the sweep, showing the head and coil at the clip frame the
+    rig is tracking, so the page's uploads are tracked as a real device's."""
+
+    def __init__(self, preset: str = "paper", seed: int = 1, jpeg_quality: int = 85) -> None:
+        self.handheld = SimHandheld(preset, seed)
+        self.quality = jpeg_quality
+        self.step = 0
+        self._lock = threading.Lock()
+
+    def jpeg(self, frame: int) -> bytes:
+        """The next handheld image (JPEG), the scene at clip ``frame`` (any thread)."""
+        with self._lock:
+            step, self.step = self.step, self.step + 1
+            img = self.handheld.render(frame, step)
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, self.quality])
+        if not ok:
+            raise RuntimeError("the handheld image could not be encoded")
+        return buf.tobytes()
+
+    def close(self) -> None:
+        self.handheld.close()
 
 
 def write_y4m(path: str | Path, images_bgr: list[np.ndarray], fps: int = 30) -> Path:

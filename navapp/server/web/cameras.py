@@ -1,5 +1,6 @@
 """``/api/cameras``, ``/api/devices``: the rig's camera frames with their overlay (JPEG and
-an MJPEG stream), and browser cameras' uploads and frames (``service/devices.py``)."""
+an MJPEG stream), browser cameras' uploads and frames (``service/devices.py``), and the
+demo's simulated handheld camera (``/api/sim/handheld.jpg``)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,14 @@ from navapp.cameras.browser import UnknownDeviceError, UploadError
 from navapp.server.service.devices import DeviceBusyError, DeviceHub, annotate_device
 from navapp.server.service.errors import AppError, NotFoundError
 from navapp.server.service.views import annotate
-from navapp.server.web.request import APP_KEY, DEVICES_KEY, json_error, read_body, read_json
+from navapp.server.web.request import (
+    APP_KEY,
+    DEVICES_KEY,
+    HANDHELD_KEY,
+    json_error,
+    read_body,
+    read_json,
+)
 
 STREAM_FPS = 15.0
 MAX_UPLOAD_BYTES = 8 * 1024 * 1024
@@ -139,4 +147,18 @@ async def device_frame(request: web.Request) -> web.Response:
         return buf.tobytes()
 
     data = await asyncio.get_running_loop().run_in_executor(request.app[APP_KEY].view_pool, encode)
+    return web.Response(body=data, content_type="image/jpeg")
+
+
+async def sim_handheld_frame(request: web.Request) -> web.Response:
+    """The next image of the demo's simulated handheld (``navapp demo --device sim``), the
+    scene as at the clip frame the rig tracks now: the device page uploads it as its own."""
+    feed = request.app[HANDHELD_KEY]
+    if feed is None:
+        raise NotFoundError("no simulated handheld: start navapp demo --device sim")
+    app = request.app[APP_KEY]
+    st = app.state
+    frame = 0 if st is None or st.frameset.source_frame is None else st.frameset.source_frame
+    pool = request.app[DEVICES_KEY].pool  # the device thread: never the rig's tracking
+    data = await asyncio.get_running_loop().run_in_executor(pool, feed.jpeg, frame)
     return web.Response(body=data, content_type="image/jpeg")

@@ -17,6 +17,7 @@ import ssl
 import subprocess
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import aiohttp
 from aiohttp import web
@@ -31,6 +32,7 @@ from navapp.server.web.middleware import errors_middleware, headers_middleware
 from navapp.server.web.request import (
     APP_KEY,
     DEVICES_KEY,
+    HANDHELD_KEY,
     HTTP_KEY,
     POLICY_KEY,
     SCENE_KEY,
@@ -49,6 +51,7 @@ def build_web_app(
     sealed: SealedViser,
     policy: DoorPolicy,
     url: Callable[[], str] | None = None,
+    handheld: Any = None,
 ) -> web.Application:
     w = web.Application(
         middlewares=[headers_middleware, guard_middleware(policy), errors_middleware],
@@ -62,6 +65,7 @@ def build_web_app(
         app.devices = DeviceHub(app)
     w[DEVICES_KEY] = app.devices
     w[scene_api.GLB_KEY] = {}
+    w[HANDHELD_KEY] = handheld
 
     async def on_startup(wa: web.Application) -> None:
         # viser is reached on its private socket, each request carrying the scene secret.
@@ -105,6 +109,7 @@ def build_web_app(
     r.add_get("/api/devices", cameras.list_devices)
     r.add_post("/api/devices", cameras.add_device)
     r.add_get("/api/devices/{name}/frame.jpg", cameras.device_frame)
+    r.add_get("/api/sim/handheld.jpg", cameras.sim_handheld_frame)
     r.add_get("/api/scene/head.glb", scene_api.head_glb)
     r.add_get("/api/scene/state", scene_api.state)
     r.add_get("/api/recording", session.recording)
@@ -167,8 +172,10 @@ class Server:
         tls: ssl.SSLContext | None = None,
         device_calibrations: dict[str, str] | None = None,
         allow_hosts: tuple[str, ...] = (),
+        handheld: Any = None,
     ) -> None:
         self.app = app
+        self.handheld = handheld  # the demo's simulated handheld camera, or None
         names = frozenset(h.strip().lower().rstrip(".") for h in allow_hosts if h.strip())
         self.policy = DoorPolicy(host, port, tls is not None, token, names)
         self.device_calibrations = device_calibrations
@@ -199,7 +206,9 @@ class Server:
         self.scene.start()
         self.app.devices = DeviceHub(self.app, self.device_calibrations)
         self._runner = web.AppRunner(
-            build_web_app(self.app, self.scene, self.sealed, self.policy, lambda: self.url)
+            build_web_app(
+                self.app, self.scene, self.sealed, self.policy, lambda: self.url, self.handheld
+            )
         )
         await self._runner.setup()
         site = web.TCPSite(self._runner, self.host, self.port, ssl_context=self.tls)
@@ -218,3 +227,5 @@ class Server:
         if self.sealed is not None:
             with contextlib.suppress(Exception):
                 self.sealed.stop()
+        if self.handheld is not None:
+            self.handheld.close()
