@@ -33,8 +33,8 @@ class HandheldPath:
 
     views: int = 16
     # The demo preset's head tags 0 and 2 are both in view from here: a pose from two tags.
-    azimuth_deg: tuple[float, float] = (-40.0, -10.0)
-    elevation_deg: tuple[float, float] = (30.0, 37.0)
+    azimuth_deg: tuple[float, float] = (-40.0, -20.0)
+    elevation_deg: tuple[float, float] = (30.0, 35.0)
     roll_deg: tuple[float, float] = (-6.0, 4.0)  # a hand does not hold a tablet level
     distance_m: float = 0.42
     width: int = 640

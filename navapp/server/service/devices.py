@@ -9,6 +9,10 @@ inv(T_cam_head)``; the overlay itself needs only ``T_cam_head`` and what the nav
 state holds in the head frame (stimulation point, target, coil axis), so it registers
 to the device's image even while its world pose is approximate.
 
+The answer also carries what the device page needs to draw the 3D scene on that same
+frame itself (docs/design.md, *The device page*): the intrinsics the pose was fitted with
+and the coil and stimulation point in the head frame (``device_scene``).
+
 Device frames never enter the fixed rig's fusion (their pose comes from the head, so
 their head views would be counted twice) and are tracked on their own worker thread:
 a slow or flooding device cannot delay the fixed cameras' tracking. A frame that arrives
