@@ -181,7 +181,8 @@ function warnings(answer) {
   const cam = answer && answer.camera;
   if (cam && !cam.calibrated) out.push(["caution", "UNCALIBRATED camera: field-of-view guess"]);
   if (answer && !answer.tracked) {
-    out.push(["bad", page.lastPose ? "HEAD TAGS LOST: last pose shown in grey" : "HEAD TAGS NOT IN VIEW"]);
+    const lost = page.lastPose ? ((performance.now() - page.lastPose.arrived) / 1000).toFixed(0) : null;
+    out.push(["bad", lost === null ? "HEAD TAGS NOT IN VIEW" : `HEAD TAGS LOST ${lost} s: last pose shown in grey`]);
   } else if (answer && answer.reprojection_px !== null && answer.reprojection_px > REPROJECTION_WARN_PX) {
     out.push(["caution", `head tags reprojection ${answer.reprojection_px.toFixed(1)} px (> ${REPROJECTION_WARN_PX} px)`]);
   }
@@ -194,7 +195,6 @@ function statsText() {
   const f = (s, q) => { const v = s.quantile(q); return v === null ? "—" : v.toFixed(0); };
   const t = page.drawTimes;
   const fps = t.length > 1 ? (1000 * (t.length - 1)) / (t[t.length - 1] - t[0]) : 0;
-  page.fps = fps;
   const a = page.shown && page.shown.answer;
   const rep = a && a.reprojection_px !== null ? `reprojection ${a.reprojection_px.toFixed(2)} px` : "reprojection —";
   return `upload→pose ${f(page.uploadToPose, 0.5)} ms (p95 ${f(page.uploadToPose, 0.95)}) · ` +
@@ -205,7 +205,7 @@ function drawImage(bitmap) {
   const c = $("image");
   if (c.width !== bitmap.width || c.height !== bitmap.height) {
     c.width = bitmap.width; c.height = bitmap.height;
-    for (const id of ["marks"]) { $(id).width = bitmap.width; $(id).height = bitmap.height; }
+    $("marks").width = bitmap.width; $("marks").height = bitmap.height;
     fitFrames();
   }
   c.getContext("2d").drawImage(bitmap, 0, 0);

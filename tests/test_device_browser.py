@@ -121,6 +121,13 @@ def _frozen(page) -> dict:
         page.wait_for_timeout(300)  # an upload in flight lands in `next`, never drawn
         d = page.evaluate("navappDevice.drawn")
         if d["tracked"] and d["scene"]["stim_head"] is not None:
+            # The header and footer change with every state of the rig: out of the way, so
+            # that the view stays where it was measured between two screenshots.
+            page.evaluate(
+                "for (const e of document.querySelectorAll('header, footer'))"
+                " e.style.display = 'none'"
+            )
+            page.wait_for_timeout(200)
             return d
         page.evaluate("navappDevice.paused = false")
         page.wait_for_function(f"navappDevice.drawn.frame > {d['frame']}")

@@ -341,7 +341,7 @@ def test_device_answer_carries_its_camera_and_head_frame_scene(service, devices)
         assert d["fps"] > 0  # three answers, none two seconds old
 
 
-def test_scene_for_devices_is_the_3d_view_s(service) -> None:
+def test_device_scene_is_the_3d_views_own(service) -> None:
     """``/api/scene/head.glb`` holds the 3D view's own cortex (its sulcal shading), scalp
     and coil; ``/api/scene/state`` the registration and the targets in the head frame."""
     import io
