@@ -161,7 +161,9 @@ class DeviceTracker:
         self.dev = dev
         self.brain = brain
         cam = dev.model.with_pose(np.eye(4))
-        self.tracker = Tracker(Rig(rig.tag_family, (cam,), dict(rig.bodies)))
+        # Full frames, no windows around the last pose: a hand moves the device far between
+        # its frames (a few a second), so windows predicted from the last pose miss tags.
+        self.tracker = Tracker(Rig(rig.tag_family, (cam,), dict(rig.bodies)), use_roi=False)
         self.index = 0
 
     def step(self, frame: CameraFrame, st: NavState | None) -> DeviceView:
