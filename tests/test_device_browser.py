@@ -294,3 +294,42 @@ def test_simulated_handheld_goes_through_the_device_path(demo) -> None:
         assert server.handheld.step >= dev["frames"]
     finally:
         page.close()
+
+
+def test_lost_head_tags_grey_the_last_pose(clip, tmp_path) -> None:
+    """Frames without the head after tracked ones: the page says the tags are lost and
+    greys the scene it keeps at the last tracked pose, instead of showing it as current."""
+    from playwright.sync_api import sync_playwright
+
+    _, images, _ = clip
+    blank = np.full_like(images[0], 90)
+    path = write_y4m(tmp_path / "lost.y4m", [*images[:4], *[blank] * 4])
+    th, server = start_demo(image_scale=1 / 4)
+    pw = sync_playwright().start()
+    browser = chromium(
+        pw,
+        [
+            "--use-fake-device-for-media-stream",
+            "--use-fake-ui-for-media-stream",
+            f"--use-file-for-fake-video-capture={path}",
+        ],
+    )
+    try:
+        page = browser.new_page(viewport={"width": 1024, "height": 768})
+        page.set_default_timeout(TIMEOUT_MS)
+        page.goto(f"http://127.0.0.1:{server.port}/camera?autostart=1")
+        page.wait_for_function(
+            "window.navappDevice && navappDevice.drawn && !navappDevice.drawn.tracked"
+            " && navappDevice.drawn.posed_frame !== null"
+        )
+        page.evaluate("navappDevice.paused = true")
+        drawn = page.evaluate("navappDevice.drawn")
+        assert drawn["posed_frame"] < drawn["frame"]  # the scene stays at an older frame's pose
+        assert "HEAD TAGS LOST" in page.locator("#warnings").text_content()
+        assert "bad" in page.locator("#warnings").get_attribute("data-warnings")
+        grey = page.locator("#gl-overlay").evaluate("(c) => getComputedStyle(c).filter")
+        assert "grayscale(1)" in grey, grey
+    finally:
+        browser.close()
+        pw.stop()
+        th.stop()
