@@ -318,11 +318,12 @@ def test_lost_head_tags_grey_the_last_pose(clip, tmp_path) -> None:
         page = browser.new_page(viewport={"width": 1024, "height": 768})
         page.set_default_timeout(TIMEOUT_MS)
         page.goto(f"http://127.0.0.1:{server.port}/camera?autostart=1")
-        page.wait_for_function(
-            "window.navappDevice && navappDevice.drawn && !navappDevice.drawn.tracked"
-            " && navappDevice.drawn.posed_frame !== null"
+        page.wait_for_function(  # and stop there: the next frame could be a tracked one
+            """(() => { const d = window.navappDevice && navappDevice.drawn;
+              if (!d || d.tracked || d.posed_frame === null) return false;
+              navappDevice.paused = true;
+              return true; })()"""
         )
-        page.evaluate("navappDevice.paused = true")
         drawn = page.evaluate("navappDevice.drawn")
         assert drawn["posed_frame"] < drawn["frame"]  # the scene stays at an older frame's pose
         assert "HEAD TAGS LOST" in page.locator("#warnings").text_content()

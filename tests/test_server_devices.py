@@ -327,8 +327,16 @@ def test_device_answer_carries_its_camera_and_head_frame_scene(service, devices)
         sc = v["scene"]
         assert set(sc) >= {"T_head_coil", "stim_head", "target_id", "on_target"}
     assert answers[0]["camera"]["K"] == tablet["K"]
-    # The scene is the state the 2D marks were drawn from: the same stimulation point.
-    v = next(v for v in answers if v["device"] == "tablet" and v["scene"]["stim_head"])
+    # The scene is the state the 2D marks were drawn from: the same stimulation point
+    # (the tablet has no lens distortion). The rig tracks the coil most of the time.
+    with_stim = [v for v in answers if v["device"] == "tablet" and v["scene"]["stim_head"]]
+    for i in range(60):
+        if with_stim:
+            break
+        time.sleep(0.1)
+        _, v = call(server, "/api/cameras/tablet/upload", jpegs["tablet", FRAMES[i % 3]], "POST")
+        with_stim = [v] if v["tracked"] and v["scene"]["stim_head"] else []
+    v = with_stim[0]
     K = np.array(v["camera"]["K"])
     uv = project_points(
         K, np.zeros(5), np.array(v["T_cam_head"]), np.array(v["scene"]["stim_head"])
