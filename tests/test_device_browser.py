@@ -43,28 +43,39 @@ def clip(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def demo(clip):
-    th, server = start_demo(
-        image_scale=1 / 3, allow_hosts=(INSECURE_HOST,), handheld=HandheldFeed(seed=1)
-    )
+def pw():
+    """One Playwright for the module: a second one cannot start while the first runs."""
     from playwright.sync_api import sync_playwright
 
-    pw = sync_playwright().start()
-    browser = chromium(
+    p = sync_playwright().start()
+    yield p
+    p.stop()
+
+
+def fake_camera(pw, clip_path, *extra: str):
+    """Chromium whose camera plays ``clip_path`` (y4m), granted without asking."""
+    return chromium(
         pw,
         [
             "--use-fake-device-for-media-stream",
             "--use-fake-ui-for-media-stream",
-            f"--use-file-for-fake-video-capture={clip[0]}",
-            f"--host-resolver-rules=MAP {INSECURE_HOST} 127.0.0.1",
+            f"--use-file-for-fake-video-capture={clip_path}",
+            *extra,
         ],
     )
+
+
+@pytest.fixture(scope="module")
+def demo(clip, pw):
+    th, server = start_demo(
+        image_scale=1 / 3, allow_hosts=(INSECURE_HOST,), handheld=HandheldFeed(seed=1)
+    )
+    browser = fake_camera(pw, clip[0], f"--host-resolver-rules=MAP {INSECURE_HOST} 127.0.0.1")
     try:
         assert wait_until(lambda: server.app.frames_tracked > 5, 60)
         yield server, browser
     finally:
         browser.close()
-        pw.stop()
         th.stop()
 
 
@@ -296,24 +307,14 @@ def test_simulated_handheld_goes_through_the_device_path(demo) -> None:
         page.close()
 
 
-def test_lost_head_tags_grey_the_last_pose(clip, tmp_path) -> None:
+def test_lost_head_tags_grey_the_last_pose(demo, clip, pw, tmp_path) -> None:
     """Frames without the head after tracked ones: the page says the tags are lost and
     greys the scene it keeps at the last tracked pose, instead of showing it as current."""
-    from playwright.sync_api import sync_playwright
-
+    server, _ = demo
     _, images, _ = clip
     blank = np.full_like(images[0], 90)
     path = write_y4m(tmp_path / "lost.y4m", [*images[:4], *[blank] * 4])
-    th, server = start_demo(image_scale=1 / 4)
-    pw = sync_playwright().start()
-    browser = chromium(
-        pw,
-        [
-            "--use-fake-device-for-media-stream",
-            "--use-fake-ui-for-media-stream",
-            f"--use-file-for-fake-video-capture={path}",
-        ],
-    )
+    browser = fake_camera(pw, path)
     try:
         page = browser.new_page(viewport={"width": 1024, "height": 768})
         page.set_default_timeout(TIMEOUT_MS)
@@ -332,5 +333,3 @@ def test_lost_head_tags_grey_the_last_pose(clip, tmp_path) -> None:
         assert "grayscale(1)" in grey, grey
     finally:
         browser.close()
-        pw.stop()
-        th.stop()
