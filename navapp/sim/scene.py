@@ -480,7 +480,7 @@ class SimScene:
         r = next((r for r in self.renderers if r.cam.name == name), None)
         if r is None:
             raise KeyError(f"no camera {name!r} in the scene")
-        fs = self._frame_scene(frame)
+        fs = self._frame_scenes(frame)[name]
         lay = self.events.active(frame, r.index)
         return self._render_camera(r, fs, lay, self.noise_seed(frame, r.index))[1]
 
