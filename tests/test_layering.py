@@ -46,6 +46,7 @@ CORE = (
     "navapp.pipeline",
     "navapp.poses_jsonl",
     "navapp.pose_history",
+    "navapp.motor",
 )
 CORE_WITH_FILES = (
     "navapp.atomicio",
