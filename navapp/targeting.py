@@ -32,6 +32,7 @@ import numpy as np
 from navapp.anatomy.errors import AnatomyError
 from navapp.errors import UserError
 from navapp.geometry import as_list, make_T, skew, transform_points
+from navapp.motor import MepResult
 
 if TYPE_CHECKING:
     from navapp.anatomy.model import Anatomy
@@ -936,7 +937,9 @@ class StimulationEvent:
     ``trigger_time_s`` is a device's own time of the pulse on the same clock (None for a
     key or button), and ``time_s`` the time the pose refers to: for a trigger, the pose
     interpolated at the trigger's time (``navapp.pose_history``), no pose when the coil
-    was not tracked then."""
+    was not tracked then. ``mep`` is the EMG's answer, known only after the MEP window has
+    passed (journalled as its own ``mep`` record, ``with_mep``); ``intensity_pct_mso`` the
+    stimulator output typed or received when it fired."""
 
     time_s: float
     T_head_coil: np.ndarray | None
@@ -951,6 +954,11 @@ class StimulationEvent:
     time_unix: float | None = None
     source: str = "manual"
     trigger_time_s: float | None = None
+    mep: MepResult | None = None
+    intensity_pct_mso: float | None = None
+
+    def with_mep(self, mep: MepResult | None) -> StimulationEvent:
+        return replace(self, mep=mep)
 
     def to_json(self) -> dict:
         return {
@@ -967,6 +975,8 @@ class StimulationEvent:
             "uncertainty": None if self.uncertainty is None else self.uncertainty.to_json(),
             "on_target": self.on_target,
             "label": self.label,
+            "mep": None if self.mep is None else self.mep.to_json(),
+            "intensity_pct_mso": self.intensity_pct_mso,
         }
 
     @classmethod
@@ -988,6 +998,8 @@ class StimulationEvent:
             None if d.get("time_unix") is None else float(d["time_unix"]),
             pulse_source(d.get("source", "manual")),
             None if d.get("trigger_time_s") is None else float(d["trigger_time_s"]),
+            sub("mep", MepResult),
+            None if d.get("intensity_pct_mso") is None else float(d["intensity_pct_mso"]),
         )
 
 
@@ -1012,6 +1024,7 @@ def stimulation_event(
     time_unix: float | None = None,
     source: str = "manual",
     trigger_time_s: float | None = None,
+    intensity_pct_mso: float | None = None,
 ) -> StimulationEvent:
     """Record a pulse from this frame's poses (or those interpolated at a trigger's time):
     computes the point, errors and uncertainty."""
@@ -1032,4 +1045,5 @@ def stimulation_event(
         None if time_unix is None else float(time_unix),
         pulse_source(source),
         None if trigger_time_s is None else float(trigger_time_s),
+        intensity_pct_mso=None if intensity_pct_mso is None else float(intensity_pct_mso),
     )

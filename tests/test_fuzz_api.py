@@ -116,6 +116,7 @@ def valid_bodies(server: Server) -> dict[str, list[dict]]:
         "confirm": [{"name": "fuzz pending"}, {}],
         "active": [{"id": "t1"}, {"id": None}],
         "pulse": [{"label": "fuzz"}, {}],
+        "intensity": [{"intensity_pct_mso": 55}, {"intensity_pct_mso": None}],
         "registration": [{"name": "nasion"}, {"name": "lpa"}, {}],
         "devices": [DEVICE, {**DEVICE, "hfov_deg": 70}],
         "recording": [{"name": "fuzzrec"}, {}],
@@ -272,6 +273,8 @@ def makers(server: Server) -> dict[tuple[str, str], Maker]:
         ("POST", "/api/active"): post(pick("/api/active"), js("active")),
         ("POST", "/api/pulse"): post(pick("/api/pulse"), js("pulse")),
         ("GET", "/api/pulses"): get(pick("/api/pulses")),
+        ("GET", "/api/motor"): get(pick("/api/motor")),
+        ("POST", "/api/intensity"): post(pick("/api/intensity"), js("intensity")),
         ("GET", "/api/registration"): get(pick("/api/registration")),
         ("POST", "/api/registration/{action}"): post(
             lambda rng: (

@@ -47,6 +47,7 @@ CORE = (
     "navapp.poses_jsonl",
     "navapp.pose_history",
     "navapp.motor",
+    "navapp.motormap",
 )
 CORE_WITH_FILES = (
     "navapp.atomicio",

@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 from navapp.geometry import make_T
+from navapp.motor import MepResult
 from navapp.session import (
     JOURNAL,
     PULSE_COLUMNS,
@@ -105,6 +106,31 @@ def test_replay_restores_targets_registration_and_pulses(tmp_path: Path) -> None
     np.testing.assert_allclose(st.pulses[2].event.T_head_coil, event(2, None).T_head_coil)
     assert st.pulses[0].event.target.name == "left DLPFC"
     assert st.last_seq == 1 + 7 + 4  # header, 7 changes, 5 pulses from 0
+
+
+def test_an_mep_is_its_own_record_and_replays_onto_its_pulse(tmp_path: Path) -> None:
+    s = Session(tmp_path)
+    fill(s, pulses=3)
+    size = (tmp_path / JOURNAL).stat().st_size
+    mep = MepResult(812.5, 21.25, 12.0, 2.5, None, (15.0, 50.0))
+    rec = s.mep(s.state.pulses[1].seq, mep)
+    assert rec.event.mep == mep and rec.event.label == "p1"
+    rejected = MepResult(300.0, 22.0, 80.0, 20.0, "background 80 uV", (15.0, 50.0))
+    s.mep(s.state.pulses[2].seq, rejected)
+    with pytest.raises(ValueError, match="no pulse was journalled as record 2"):
+        s.mep(2, mep)  # record 2 is a target, not a pulse: refused, nothing written
+    s.close()
+    text = (tmp_path / JOURNAL).read_text()
+    assert text.startswith(text[:size]) and text.count('"kind":"mep"') == 2  # appended only
+    st = Session(tmp_path).state
+    assert st.problems == []
+    assert [p.event.mep for p in st.pulses] == [None, mep, rejected]
+    assert st.pulses[2].event.mep.accepted_uv is None
+    # a journal written before MEPs (no mep, no intensity keys) loads as pulses without them
+    old = event(0, None).to_json()
+    del old["mep"], old["intensity_pct_mso"]
+    ev = StimulationEvent.from_json(old)
+    assert ev.mep is None and ev.intensity_pct_mso is None
 
 
 def test_torn_last_line_is_moved_aside_and_appends_continue(tmp_path: Path) -> None:

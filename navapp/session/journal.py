@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from navapp import atomicio
+from navapp.motor import MepResult
 from navapp.session.exports import write_exports
 from navapp.session.records import (
     FORMAT,
@@ -289,6 +290,13 @@ class Session:
         """Log a pulse; on return it is on disk (fsync'd)."""
         self._append("pulse", {"event": event.to_json()})
         return self.state.pulses[-1]
+
+    def mep(self, pulse_seq: int, mep: MepResult) -> PulseRecord:
+        """Add the MEP to the pulse journalled as record ``pulse_seq`` (its own record: the
+        pulse line is never rewritten); returns the pulse with it."""
+        i = self.state.pulse_index(pulse_seq)  # refused before anything is written
+        self._append("mep", {"pulse_seq": int(pulse_seq), "mep": mep.to_json()})
+        return self.state.pulses[i]
 
     def fiducial(self, name: str, point_head: np.ndarray) -> None:
         point = np.asarray(point_head, float).tolist()

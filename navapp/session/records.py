@@ -27,6 +27,9 @@ rename, a delete, a thresholds edit; at most ``UNDO_DEPTH`` kept), naming the re
 undoes and carrying what it restores (``name``; ``thresholds``; ``target``, ``index`` and
 ``active`` for a delete), so it replays without re-deriving anything. Older journals have
 none of these kinds and replay as before.
+``mep`` {pulse_seq, mep} is the MEP of the pulse journalled as record ``pulse_seq``
+(``MepResult.to_json``), appended once the EMG after the pulse has arrived: the pulse is on
+disk at once, and the journal stays append-only.
 ``active`` is the active target after the change, so replay never re-derives app policy.
 """
 
@@ -62,6 +65,7 @@ KINDS = (
     "target_pending",
     "target_pending_cancelled",
     "undo",
+    "mep",
 )
 
 

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from navapp.motor import MepResult
 from navapp.session.records import JOURNAL, decode_record, records_text
 from navapp.targeting import OnTargetThresholds, StimulationEvent, Target
 
@@ -155,6 +156,11 @@ class SessionState:
         elif kind == "pulse":
             ev = StimulationEvent.from_json(d["event"])
             self.pulses.append(PulseRecord(int(rec["seq"]), float(rec["t"]), ev))
+        elif kind == "mep":
+            i = self.pulse_index(int(d["pulse_seq"]))
+            p = self.pulses[i]
+            ev = p.event.with_mep(MepResult.from_json(d["mep"]))
+            self.pulses[i] = PulseRecord(p.seq, p.wall_s, ev)
         elif kind == "rig":
             if not isinstance(d.get("sha256"), str):
                 raise ValueError("rig: no sha256")
@@ -177,6 +183,13 @@ class SessionState:
             self.pending = None
         elif kind == "undo":
             self._undo(d)
+
+    def pulse_index(self, seq: int) -> int:
+        """The index in ``pulses`` of the pulse journalled as record ``seq``."""
+        for i in range(len(self.pulses) - 1, -1, -1):  # an MEP follows its pulse closely
+            if self.pulses[i].seq == seq:
+                return i
+        raise ValueError(f"no pulse was journalled as record {seq}")
 
     def _undoable(self, rec: dict, kind: str, tid: str, restore: dict) -> None:
         self.undo_stack.append(Undoable(int(rec["seq"]), kind, str(tid), restore))

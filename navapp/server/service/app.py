@@ -35,6 +35,8 @@ from navapp.config import CameraModel, Rig, RigError, load_rig, rig_to_dict
 from navapp.frames import FrameSet
 from navapp.geometry import inv_T
 from navapp.memory import release_periodically
+from navapp.motor import MepResult
+from navapp.motormap import PulseMotorMap, pulse_motor_map
 from navapp.pipeline import NavigationPipeline, NavState, mri_ray
 from navapp.pose_history import PoseHistory, PoseSample
 from navapp.server.service.calibrate import CalibrationSteps
@@ -75,6 +77,7 @@ MAX_NUDGE_MM = 20.0  # a pending target is adjusted in small steps; farther: cli
 # A device's trigger waits this long (s) for the frame after it to be tracked, so its pose
 # can be interpolated; then it is logged with what the history holds (no pose if none).
 TRIGGER_WAIT_S = 1.0
+MAX_INTENSITY_PCT_MSO = 100.0
 
 
 class Source(Protocol):
@@ -149,10 +152,14 @@ class NavApp:
         # The coil's recent poses, so a device's pulse gets the pose at its own time.
         self.pose_history = PoseHistory()
         self._waiting_triggers: list[tuple[float, str, str]] = []  # (time_s, source, label)
+        # The stimulator output (% MSO) each pulse is logged with: typed, or received.
+        self.intensity_pct_mso: float | None = None
+        self.emg: Any = None  # the EMG inlet (navapp/lab/emg.py), when one is connected
         self.frames: Mailbox[FrameSet] = Mailbox()
         self.states: Broadcast[NavState] = Broadcast()
         self.latency = LatencyLog()
-        self.listeners: list[Callable[[str], None]] = []  # "targets", "registration", "pulse"
+        # "targets", "registration", "pulse", "mep", "intensity", ...
+        self.listeners: list[Callable[[str], None]] = []
         self.loop: asyncio.AbstractEventLoop | None = None
         self.frames_tracked = 0
         self.tracking_rate = TrackingRate()
@@ -204,6 +211,10 @@ class NavApp:
         """Take up what the session journal holds: a restart continues the session."""
         st = self.session.state
         self.pulses = [p.event for p in st.pulses]
+        # The intensity goes on as the last pulse had it (until typed or received again).
+        self.intensity_pct_mso = next(
+            (ev.intensity_pct_mso for ev in reversed(self.pulses) if ev.intensity_pct_mso), None
+        )
         if st.registration is not None:
             r = st.registration
             self.navigator.T_head_mri = np.asarray(r.T_head_mri, float)
@@ -590,6 +601,7 @@ class NavApp:
                 time_unix=self.clock.unix(t_s),
                 source=source,
                 trigger_time_s=time_s,
+                intensity_pct_mso=self.intensity_pct_mso,
             )
         except ValueError as e:
             raise AppError(str(e)) from None
@@ -629,6 +641,36 @@ class NavApp:
             self.log_pulse(label[:MAX_PULSE_LABEL_CHARS], source=source, time_s=time_s)
         except Exception as e:  # a device's pulse never ends the loop's callback silently
             self.errors.append(f"{source} pulse at {time_s:.3f} s not logged: {e!r}")
+
+    def record_mep(self, index: int, mep: MepResult) -> StimulationEvent:
+        """Add the MEP measured after pulse ``index`` (0-based, in ``pulses``); journalled
+        as its own record before the pulse shows it."""
+        if not 0 <= index < len(self.pulses):
+            raise NotFoundError(f"pulse: no pulse {index + 1} (there are {len(self.pulses)})")
+        rec = self.session.mep(self.session.state.pulses[index].seq, mep)
+        self.pulses[index] = rec.event
+        self._changed("mep")
+        return rec.event
+
+    def set_intensity(self, pct_mso: float | None) -> None:
+        """The stimulator output the next pulses are logged with (None: unknown)."""
+        if pct_mso is not None:
+            if isinstance(pct_mso, bool) or not isinstance(pct_mso, int | float):
+                raise AppError(f"intensity_pct_mso: expected a number, got {pct_mso!r:.40}")
+            if not 0.0 < pct_mso <= MAX_INTENSITY_PCT_MSO:
+                raise AppError(
+                    "intensity_pct_mso: expected a stimulator output of 1 to 100 % MSO, "
+                    f"got {pct_mso:g}"
+                )
+            pct_mso = float(pct_mso)
+        self.intensity_pct_mso = pct_mso
+        self._changed("intensity")
+
+    def motor_map(self, pulses: list[StimulationEvent] | None = None) -> PulseMotorMap:
+        """The motor map of ``pulses`` (default: those so far; a worker thread passes a
+        copy taken on the loop) and the Rossini count at the current intensity."""
+        pulses = list(self.pulses) if pulses is None else pulses
+        return pulse_motor_map(pulses, self.anatomy, self.intensity_pct_mso)
 
     # ---- registration -------------------------------------------------------------------
     def _tool_in_head(self) -> np.ndarray:
@@ -818,6 +860,8 @@ class NavApp:
             | {"T_head_mri": self.navigator.T_head_mri.tolist()},
             "targets": self.targets_json(),
             "pulses": len(self.pulses),
+            "intensity_pct_mso": self.intensity_pct_mso,
+            "emg": None if self.emg is None else self.emg.status(),
             "recording": self.recording_json(),
             "devices": {} if self.devices is None else self.devices.status(),
             "lab": {} if self.lab is None else self.lab.status(),

@@ -98,6 +98,8 @@ def build_web_app(
     r.add_post("/api/active", targets.set_active)
     r.add_post("/api/pulse", session.pulse)
     r.add_get("/api/pulses", session.pulses)
+    r.add_get("/api/motor", session.motor)
+    r.add_post("/api/intensity", session.intensity)
     r.add_get("/api/registration", session.registration)
     r.add_post("/api/registration/{action}", session.registration)
     r.add_get("/api/session", session.session_export)

@@ -23,7 +23,33 @@ async def pulse(request: web.Request) -> web.Response:
 
 
 async def pulses(request: web.Request) -> web.Response:
-    return web.json_response([p.to_json() for p in request.app[APP_KEY].pulses])
+    """Each pulse's event, with ``mep_uv``: its accepted MEP (null: no EMG, not yet
+    measured, or rejected; ``mep.rejected`` says why)."""
+    rows = []
+    for ev in request.app[APP_KEY].pulses:
+        rows.append(ev.to_json() | {"mep_uv": None if ev.mep is None else ev.mep.accepted_uv})
+    return web.json_response(rows)
+
+
+async def motor(request: web.Request) -> web.Response:
+    """The motor map (MRI frame, mm), hotspot, CoG, Rossini count and last MEP."""
+    app = request.app[APP_KEY]
+    pulses = list(app.pulses)  # taken on the loop, where pulses change
+    loop = asyncio.get_running_loop()
+    view = await loop.run_in_executor(app.request_pool, app.motor_map, pulses)
+    return web.json_response(
+        view.to_json() | {"emg": None if app.emg is None else app.emg.status()}
+    )
+
+
+async def intensity(request: web.Request) -> web.Response:
+    """``{"intensity_pct_mso": 55}`` (null: unknown): the output the next pulses carry."""
+    data = await read_json(request)
+    if "intensity_pct_mso" not in data:
+        raise AppError("intensity_pct_mso: missing (% of maximum stimulator output, or null)")
+    app = request.app[APP_KEY]
+    app.set_intensity(data["intensity_pct_mso"])
+    return web.json_response({"intensity_pct_mso": app.intensity_pct_mso})
 
 
 async def registration(request: web.Request) -> web.Response:
