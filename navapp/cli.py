@@ -102,6 +102,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         return run_terminal_demo(frames=args.frames, seed=args.seed)
     from navapp.server.launch import run_demo
 
+    emg, mep = _emg_options(args)
     return run_demo(
         args.host,
         args.port,
@@ -116,12 +117,16 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         session_dir=args.session,
         lab=lab_options(args),
         device=args.device,
+        emg=emg,
+        mep=mep,
+        lab_sim=args.lab_sim,
     )
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from navapp.server.launch import run_site
 
+    emg, mep = _emg_options(args)
     return run_site(
         Path(args.config),
         args.host,
@@ -132,6 +137,43 @@ def _cmd_run(args: argparse.Namespace) -> int:
         allow_hosts=tuple(args.allow_host),
         igtl_host=args.igtl_host,
         lab=lab_options(args),
+        emg=emg,
+        mep=mep,
+    )
+
+
+def _emg_options(args: argparse.Namespace) -> tuple[object, object]:
+    """The EMG stream (``EmgSpec`` or None) and the MEP settings of the command line,
+    checked before anything starts."""
+    from navapp.lab.emg import EmgSpec
+    from navapp.motor import MepSettings, MepSettingsError, parse_window_ms
+
+    settings = MepSettings(window_ms=parse_window_ms(args.mep_window_ms))
+    if args.emg_channel < 0:
+        raise MepSettingsError(f"--emg-channel: expected 0 or more, got {args.emg_channel}")
+    if args.emg_lsl is None:
+        return None, settings
+    name, by_type = args.emg_lsl, args.emg_lsl.startswith("type=")
+    if by_type:
+        name = name[len("type=") :]
+    if not name:
+        raise MepSettingsError("--emg-lsl: expected an LSL stream name (or type=TYPE)")
+    return EmgSpec(name, args.emg_channel, by_type), settings
+
+
+def _add_emg_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--emg-lsl",
+        metavar="NAME",
+        help="EMG amplifier's LSL stream, by name (or type=EMG: the first stream of that "
+        "type): every pulse gets its MEP",
+    )
+    p.add_argument("--emg-channel", type=int, default=0, help="EMG channel (from 0; default 0)")
+    p.add_argument(
+        "--mep-window-ms",
+        default="15,50",
+        metavar="START,END",
+        help="MEP window after the pulse, ms (default 15,50)",
     )
 
 
@@ -288,11 +330,18 @@ def build_parser() -> argparse.ArgumentParser:
         "it exists (default: a fresh temporary folder)",
     )
     _add_lab_options(d)
+    _add_emg_options(d)
     d.add_argument(
         "--device",
         choices=("sim",),
         help="sim: a simulated handheld camera moving around the head, for the device page "
         "(/camera?source=sim) without a phone",
+    )
+    d.add_argument(
+        "--lab-sim",
+        action="store_true",
+        help="a simulated stimulator and EMG amplifier (LSL outlets): a pulse every 2-4 s "
+        "with an MEP that depends on the distance from a hidden hotspot",
     )
     d.set_defaults(func=_cmd_demo)
 
@@ -304,6 +353,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_serve_options(r)
     _add_lab_options(r)
+    _add_emg_options(r)
     r.set_defaults(func=_cmd_run)
 
     x = sub.add_parser(

@@ -75,6 +75,9 @@ class MepSettings:
         return self.window_ms[1] / 1e3
 
 
+DEFAULT_MEP = MepSettings()
+
+
 def parse_window_ms(text: str, option: str = "--mep-window-ms") -> tuple[float, float]:
     """``"15,50"`` -> (15.0, 50.0); a ``MepSettingsError`` naming ``option`` otherwise."""
     parts = text.split(",")
@@ -143,7 +146,7 @@ def measure_mep(
     times_s: np.ndarray,
     pulse_s: float,
     rate_hz: float,
-    settings: MepSettings = MepSettings(),
+    settings: MepSettings = DEFAULT_MEP,
 ) -> MepResult:
     """The MEP of the pulse at ``pulse_s`` in one channel's trace (``samples_uv`` (N,),
     ``times_s`` (N,) on the pulse's clock, increasing; ``rate_hz`` the nominal rate)."""

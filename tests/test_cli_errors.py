@@ -179,3 +179,15 @@ def test_register_mistakes_of_every_kind_are_one_line(capsys, tmp_path: Path) ->
     assert one_error(capsys, argv) == (
         f"error: {earlier}: tip_pointer: expected 3 finite numbers, got shape (2,)"
     )
+
+
+def test_emg_options_are_checked_before_anything_starts(capsys) -> None:
+    assert one_error(capsys, ["demo", "--port", "0", "--mep-window-ms", "50,15"]) == (
+        "error: --mep-window-ms: expected 0 <= START < END <= 1000 ms, got '50,15'"
+    )
+    assert one_error(
+        capsys, ["demo", "--port", "0", "--emg-lsl", "amp", "--emg-channel", "-1"]
+    ) == ("error: --emg-channel: expected 0 or more, got -1")
+    assert one_error(capsys, ["demo", "--port", "0", "--emg-lsl", "type="]) == (
+        "error: --emg-lsl: expected an LSL stream name (or type=TYPE)"
+    )

@@ -3,7 +3,8 @@ navapp's Lab Streaming Layer outlets (poses, stimulation point, pulse markers).
 
 IO shell: devices and sockets, each on its own thread or on the app's loop, never on the
 tracking thread. A device's pulse is handed to ``NavApp.trigger_pulse`` with its own time,
-which logs it with the coil pose at that time (``navapp.pose_history``).
+which logs it with the coil pose at that time (``navapp.pose_history``). ``emg.py`` reads
+an EMG amplifier's stream and gives every pulse its MEP (``launch.attach_emg``).
 """
 
 from __future__ import annotations

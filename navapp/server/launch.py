@@ -15,6 +15,8 @@ import numpy as np
 from navapp.anatomy import Anatomy
 from navapp.geometry import transform_points
 from navapp.lab import Lab, LabOptions
+from navapp.lab.emg import EmgInlet, EmgSpec, PulseMeps
+from navapp.motor import DEFAULT_MEP, MepSettings
 from navapp.netaddr import is_loopback
 from navapp.server.service.app import NavApp
 from navapp.server.web.server import Server, new_token, self_signed_context
@@ -93,6 +95,56 @@ def target_from_coil_pose(
     return Target(name, point, entry, axis, handle, normal, "coil pose")
 
 
+def attach_emg(app: NavApp, spec: EmgSpec, settings: MepSettings = DEFAULT_MEP) -> PulseMeps:
+    """Read ``spec``'s EMG stream and give every pulse of ``app`` its MEP (``lab/emg.py``)."""
+    inlet = EmgInlet(spec, app.clock).start()
+    app.emg = inlet
+    app.on_stop.append(inlet.close)
+    return PulseMeps(app, inlet, settings)
+
+
+def attach_lab_sim(app: NavApp, seed: int = 1) -> Any:
+    """The simulated stimulator and EMG amplifier (``sim/lab.py``) on this app: its pulses
+    are logged with ``log_pulse`` (label ``sim``), its EMG is read like a real amplifier's
+    (``attach_emg`` on its stream). The hidden hotspot is 8 mm behind the first target's
+    cortex point (the simulated operator rests the coil on the targets). Its streams'
+    names end in the process id: two demos on one network never read each other's EMG."""
+    import os
+
+    from navapp.sim.lab import LabSim, LabSimSpec
+
+    T = app.navigator.T_head_mri
+    first = next(iter(app.targets.values()), None)
+    near_mri = (
+        first.point_mri if first is not None else app.anatomy.eeg_position_mri("C3")
+    ) + np.array([0.0, -0.008, 0.0])
+    hotspot_mri = app.anatomy.cortex_index.nearest(near_mri[None, :]).point[0]
+
+    async def log() -> Any:
+        return app.log_pulse("sim")
+
+    def fire() -> Any:
+        if app.loop is None or app.loop.is_closed():
+            return None
+        return asyncio.run_coroutine_threadsafe(log(), app.loop).result(timeout=5.0)
+
+    if app.intensity_pct_mso is None:
+        app.set_intensity(60.0)  # as received from the simulated stimulator
+    sim = LabSim(
+        fire,
+        transform_points(T, hotspot_mri),
+        lambda: app.intensity_pct_mso,
+        clock=app.clock,
+        seed=seed,
+        spec=LabSimSpec(
+            emg_name=f"navapp-sim-emg-{os.getpid()}",
+            stimulator_name=f"navapp-sim-stimulator-{os.getpid()}",
+        ),
+    ).start()
+    app.on_stop.append(sim.close)
+    return sim
+
+
 async def serve_forever(
     server: Server, banner: str, streams: StreamHub | None = None, lab: Lab | None = None
 ) -> None:
@@ -162,9 +214,17 @@ def run_demo(
     igtl_host: str | None = None,
     lab: LabOptions | None = None,
     device: str | None = None,
+    emg: EmgSpec | None = None,
+    mep: MepSettings = DEFAULT_MEP,
+    lab_sim: bool = False,
     **kw: Any,
 ) -> int:
     app = demo_app(**kw)
+    if lab_sim:
+        sim = attach_lab_sim(app, kw.get("seed", 1))
+        emg = emg or EmgSpec(sim.spec.emg_name)
+    if emg is not None:
+        attach_emg(app, emg, mep)
     handheld = None
     if device == "sim":  # a handheld camera for the device page, without a phone
         from navapp.sim.handheld import HandheldFeed
@@ -298,6 +358,8 @@ def run_site(
     allow_hosts: tuple[str, ...] = (),
     igtl_host: str | None = None,
     lab: LabOptions | None = None,
+    emg: EmgSpec | None = None,
+    mep: MepSettings = DEFAULT_MEP,
 ) -> int:
     from navapp.calibration.intrinsics import CalibrationError, load_intrinsics
     from navapp.cameras.webcam import WebcamSource
@@ -327,6 +389,8 @@ def run_site(
         session_dir=(config.parent / session) if session else None,
         rig_files=rig_files,
     )
+    if emg is not None:
+        attach_emg(app, emg, mep)
     server = make_server(app, host, port, tls, config.parent / ".navapp", devices, allow_hosts)
     streams = StreamHub.for_server(server, unity_port, igtl_port, igtl_host)
     banner = f"navapp run: {len(specs)} webcams from {config}"

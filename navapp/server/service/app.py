@@ -155,6 +155,7 @@ class NavApp:
         # The stimulator output (% MSO) each pulse is logged with: typed, or received.
         self.intensity_pct_mso: float | None = None
         self.emg: Any = None  # the EMG inlet (navapp/lab/emg.py), when one is connected
+        self.on_stop: list[Callable[[], None]] = []  # devices attached by the launcher
         self.frames: Mailbox[FrameSet] = Mailbox()
         self.states: Broadcast[NavState] = Broadcast()
         self.latency = LatencyLog()
@@ -251,6 +252,9 @@ class NavApp:
         self.view_pool.shutdown(wait=False, cancel_futures=True)
         self.request_pool.shutdown(wait=False, cancel_futures=True)
         self.calibration.close()
+        for close in self.on_stop:
+            with contextlib.suppress(Exception):
+                close()
         self.session.close()
 
     def spawn(self, coro: Any, name: str) -> asyncio.Task:
