@@ -20,6 +20,7 @@ from typing import Literal
 
 import numpy as np
 
+from navapp.motormap import last_mep, threshold_count
 from navapp.targeting import (
     GuidanceErrors,
     OnTargetMonitor,
@@ -253,10 +254,16 @@ def guidance_markdown(v: GuidanceView) -> str:
     )
 
 
-def pulse_summary(pulses: list[StimulationEvent]) -> dict:
-    """The pulse count and the last pulse's errors, as the guide shows them."""
+def pulse_summary(pulses: list[StimulationEvent], intensity_pct_mso: float | None = None) -> dict:
+    """The pulse count and the last pulse's errors, as the guide shows them; with EMG or
+    an intensity, the last MEP and the Rossini count at that intensity (``motor``)."""
+    motor = None
+    mep = last_mep(pulses)
+    if mep is not None or intensity_pct_mso is not None:
+        count = threshold_count(pulses, intensity_pct_mso).to_json()
+        motor = {"last_mep": mep, "threshold": count, "intensity_pct_mso": intensity_pct_mso}
     if not pulses:
-        return {"count": 0, "last": None}
+        return {"count": 0, "last": None, "motor": motor}
     ev = pulses[-1]
     e = ev.errors
     last = {
@@ -270,4 +277,4 @@ def pulse_summary(pulses: list[StimulationEvent]) -> dict:
         "handle_deg": None if e is None else e.handle_deg,
         "gap_mm": None if e is None else e.gap_mm,
     }
-    return {"count": len(pulses), "last": last}
+    return {"count": len(pulses), "last": last, "motor": motor}

@@ -66,6 +66,15 @@ def last_mep(pulses: Sequence[StimulationEvent]) -> dict | None:
     return None
 
 
+def threshold_count(
+    pulses: Sequence[StimulationEvent], intensity_pct_mso: float | None
+) -> ThresholdCount:
+    """The Rossini count at ``intensity_pct_mso`` over the pulses with an accepted MEP."""
+    trials = [(ev.intensity_pct_mso, None if ev.mep is None else ev.mep.accepted_uv)
+              for ev in pulses]  # fmt: skip
+    return motor_threshold(trials, intensity_pct_mso)
+
+
 def pulse_motor_map(
     pulses: Sequence[StimulationEvent], anatomy: Anatomy, intensity_pct_mso: float | None
 ) -> PulseMotorMap:
@@ -84,7 +93,5 @@ def pulse_motor_map(
         return anatomy.cortex_index.nearest(p[None, :]).point[0]
 
     m = motor_map(np.reshape(points, (-1, 3)), amps, project=onto_cortex)
-    trials = [(ev.intensity_pct_mso, None if ev.mep is None else ev.mep.accepted_uv)
-              for ev in pulses]  # fmt: skip
-    count = motor_threshold(trials, intensity_pct_mso)
+    count = threshold_count(pulses, intensity_pct_mso)
     return PulseMotorMap(m, tuple(index), count, last_mep(pulses))

@@ -94,8 +94,26 @@
         : `${navapp.fmt(l.distance_mm)} mm · tilt ${navapp.fmt(l.tilt_deg)}° · twist ${navapp.fmt(l.handle_deg, 1, true)}° · gap ${navapp.fmt(l.gap_mm, 1, true)} mm`;
       setText($("pulse-last"), `last: ${errs}${l.on_target ? " · on target" : ""}`);
     }
+    showMotor(pl.motor);
     if (state === "on" && !shownOn) sound.chime();
     shownOn = state === "on";
+  }
+
+  // The last MEP and the Rossini count (5 of the last 10 pulses at this intensity with
+  // MEPs of at least 50 uV), shown once there is EMG or an intensity.
+  function showMotor(m) {
+    $("mep").hidden = !m;
+    if (!m) return;
+    const e = m.last_mep;
+    const ok = e && e.rejected === null && e.amplitude_uv !== null;
+    setText($("mep-uv"), ok ? String(Math.round(e.amplitude_uv)) : (e ? "✕" : "—"));
+    setText($("mep-ms"), ok && e.latency_ms !== null ? navapp.fmt(e.latency_ms) : "—");
+    $("mep-uv").classList.toggle("resp", !!ok && e.amplitude_uv >= 50);
+    setText($("mep-why"), e && e.rejected ? `pulse ${e.pulse} rejected: ${e.rejected}` : (e ? `pulse ${e.pulse}` : "no MEP yet"));
+    const t = m.threshold;
+    setText($("rmt-at"), m.intensity_pct_mso === null ? "RMT: intensity?" : `RMT at ${navapp.fmt(m.intensity_pct_mso, 0)} %`);
+    setText($("rmt"), `${t.responses}/${t.trials}${t.meets ? " ✓" : ""}`);
+    $("rmt").classList.toggle("resp", t.meets);
   }
 
   let expiry = null;
@@ -189,5 +207,8 @@
   });
   setInterval(sound.tick, 25);
 
-  navapp.live((msg, at) => { if (msg.type === "state") update(msg, at); });
+  navapp.live((msg, at) => {
+    if (msg.type === "state") update(msg, at);
+    else if (msg.type === "event" && msg.pulses) showMotor(msg.pulses.motor);
+  });
 })();

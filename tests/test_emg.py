@@ -185,6 +185,10 @@ def test_the_lab_sim_fills_the_motor_map_through_the_emg_inlet() -> None:
         motor = api(server, "/api/motor")
         on_map = [r for r in rows if r["mep_uv"] is not None and r["stim"] is not None]
         assert len(motor["points_mri_mm"]) >= len(on_map)  # more may be measured since
+        if on_map:  # the 3D view draws them: points coloured by MEP, the hotspot, the CoG
+            nodes = server.scene.motor.h
+            assert wait_until(lambda: "/head/motor/points" in nodes, 10)
+            assert "/head/motor/hotspot" in nodes
     finally:
         th.stop()
 

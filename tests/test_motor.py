@@ -197,3 +197,14 @@ def test_rossini_count_at_the_current_intensity() -> None:
     assert (c.responses, c.trials, c.meets, c.decided) == (0, 10, False, True)
     assert motor_threshold(pulses, None).trials == 0
     assert motor_threshold(pulses, 50.0).to_json()["responses"] == 3
+
+
+def test_the_map_colours_grey_below_a_response_and_viridis_above() -> None:
+    from navapp.server.scene.motor_map import NO_RESPONSE, RAMP, colours, legend_html, scale_max_uv
+
+    top = scale_max_uv(np.array([30.0, 1234.0]))
+    assert top == 1500.0 and scale_max_uv(np.array([])) == 500.0
+    c = colours(np.array([10.0, 49.9, 50.0, top, 5 * top]), top)
+    assert [tuple(x) for x in c[:2]] == [NO_RESPONSE] * 2
+    assert tuple(c[2]) == tuple(RAMP[0]) and tuple(c[3]) == tuple(RAMP[-1]) == tuple(c[4])
+    assert ">1500<" in legend_html(top) and "under 50" in legend_html(top)

@@ -12,9 +12,11 @@ from typing import Any
 
 from navapp.clock import now_s
 from navapp.guidance import guidance_markdown
+from navapp.motormap import last_mep
 from navapp.pipeline import NavState
 from navapp.server.scene.calibration_panel import CalibrationPanel
 from navapp.server.scene.camera_views import CAMERA_VIEWS
+from navapp.server.scene.motor_map import MotorPanel
 from navapp.server.scene.notify import guarded, notify
 from navapp.server.scene.targets_panel import TargetsPanel
 from navapp.server.service.app import NavApp
@@ -56,6 +58,8 @@ class Panels:
             self._build_registration()
         with tabs.add_tab("Calibration"):
             self.calibration = CalibrationPanel(g, app)
+        with tabs.add_tab("Motor map"):
+            self.motor = MotorPanel(g, app)
         self.targets.refresh_targets()
         self.targets.refresh_pending()
         self.refresh_registration()
@@ -154,4 +158,9 @@ class Panels:
             rows.insert(0, f"**⚠ camera without frames: {', '.join(lost)}**\n")
         self.gui_tracking.content = "\n".join(rows)
         g = guidance_markdown(st.guidance)
+        mep = last_mep(self.app.pulses)
+        if mep is not None and mep["rejected"] is None and mep["amplitude_uv"] is not None:
+            g += f"  \nlast MEP **{mep['amplitude_uv']:.0f} µV** (pulse {mep['pulse']})"
+        elif mep is not None:
+            g += f"  \nlast MEP (pulse {mep['pulse']}): {mep['rejected'] or 'no EMG'}"
         self.gui_guidance.content = g + f"  \npulses logged: {len(self.app.pulses)}"

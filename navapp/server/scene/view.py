@@ -30,6 +30,7 @@ from navapp.server.scene.bodies import BodyNodes
 from navapp.server.scene.camera_views import CameraViews
 from navapp.server.scene.clicks import Clicks
 from navapp.server.scene.clients import ClientView, ClientViews
+from navapp.server.scene.motor_map import MotorMapNodes
 from navapp.server.scene.panels import Panels
 from navapp.server.service.app import NavApp
 
@@ -50,6 +51,8 @@ class SceneView:
         self.ar = ARViews(app, self.clients, self.bodies, jpeg_quality)
         self.clicks = Clicks(app, self.clients)
         self.panels = Panels(server.gui, app, self.cameras.button)
+        self.motor = MotorMapNodes(server, app)
+        self.refresh_motor_map()  # a restarted session's pulses
         self.bodies.rebuild_targets()  # those a restarted session or the demo holds already
         self.bodies.rebuild_pending()
         server.on_client_connect(self.clients.on_connect)
@@ -65,7 +68,15 @@ class SceneView:
     def _frame_new_client(self, client_id: int) -> None:
         self.cameras.frame_new_client(client_id)
 
+    def refresh_motor_map(self) -> None:
+        """The map's nodes, colour bar and text from the pulses so far (app loop)."""
+        view = self.app.motor_map()
+        self.motor.rebuild(view)
+        self.panels.motor.refresh(view, self.motor.top_uv)
+
     def _on_app_change(self, what: str) -> None:
+        if what in ("pulse", "mep", "intensity", "registration"):
+            self.refresh_motor_map()
         if what == "targets":
             self.panels.targets.refresh_targets()
             self.bodies.rebuild_targets()

@@ -29,7 +29,7 @@ def state_message(app: NavApp, st: NavState) -> dict:
     return {
         "type": "state",
         **st.guidance.to_json(),
-        "pulses": pulse_summary(app.pulses),
+        "pulses": pulse_summary(app.pulses, app.intensity_pct_mso),
         "frames_tracked": app.frames_tracked,
         "frames_dropped": app.frames.dropped,  # captured, overwritten before tracking
         "tracking_hz": round(app.tracking_rate.hz(app.clock.now_s()), 2),
@@ -42,8 +42,8 @@ def event_message(app: NavApp, what: str) -> dict:
     msg: dict[str, Any] = {"type": "event", "what": what, "sent_unix": app.clock.now_unix()}
     if what == "targets":
         msg["targets"] = app.targets_json()
-    elif what == "pulse":
-        msg["pulses"] = pulse_summary(app.pulses)
+    elif what in ("pulse", "mep", "intensity"):
+        msg["pulses"] = pulse_summary(app.pulses, app.intensity_pct_mso)
     return msg
 
 
@@ -53,7 +53,7 @@ def hello_message(app: NavApp) -> dict:
         "fresh_s": FRESH_S,
         "cameras": app.rig.camera_names,
         "targets": app.targets_json(),
-        "pulses": pulse_summary(app.pulses),
+        "pulses": pulse_summary(app.pulses, app.intensity_pct_mso),
         "sent_unix": app.clock.now_unix(),
     }
 
