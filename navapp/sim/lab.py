@@ -26,7 +26,7 @@ import queue
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -58,9 +58,9 @@ class LabSimSpec:
     chunk_s: float = 0.02
 
 
-@dataclass(frozen=True)
-class SimPulse:
-    """A pulse as the amplifier draws it: LSL time, MEP amplitude and latency, activity."""
+class SimPulse(NamedTuple):
+    """A pulse as the amplifier draws it: LSL time, MEP amplitude (uV) and latency (ms), and
+    whether the muscle was active before it."""
 
     t_lsl: float
     mep_uv: float

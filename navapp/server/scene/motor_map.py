@@ -72,7 +72,7 @@ def mep_markdown(view: PulseMotorMap) -> str:
     elif e["amplitude_uv"] is None:
         last = f"**Last MEP** (pulse {e['pulse']}): no EMG"
     else:
-        lat = "-" if e["latency_ms"] is None else f"{e['latency_ms']:.1f} ms"
+        lat = "no onset" if e["latency_ms"] is None else f"{e['latency_ms']:.1f} ms"
         last = f"**Last MEP** (pulse {e['pulse']}): **{e['amplitude_uv']:.0f} µV**, {lat}"
     at = "no intensity set" if t.intensity_pct_mso is None else f"{t.intensity_pct_mso:g} % MSO"
     verdict = " ✓ threshold met" if t.meets else ""
@@ -127,10 +127,12 @@ class MotorMapNodes:
                 continue
             node = f"/head/motor/{name}"
             self.h[node] = s.add_icosphere(node, radius=0.0032, color=colour, position=lifted(p))
+            up = name == "hotspot"  # the two are often close: one label above, one below
             self.h[node + "/label"] = s.add_label(
                 node + "/label",
-                "hotspot" if name == "hotspot" else "CoG",
-                position=(0.0, 0.0, 0.007),
+                "hotspot" if up else "CoG",
+                position=(0.0, 0.0, 0.006 if up else -0.006),
+                anchor="bottom-center" if up else "top-center",
                 font_screen_scale=1.3,
             )
 
