@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from navapp.anatomy import Anatomy
-from navapp.geometry import inv_T, transform_points
+from navapp.geometry import transform_points
 from navapp.motor import MotorMap, ThresholdCount, motor_map, motor_threshold
 from navapp.targeting import StimulationEvent
 
@@ -53,7 +53,8 @@ def point_mri(ev: StimulationEvent) -> np.ndarray | None:
     """The pulse's stimulation point in the MRI frame, by the registration it was logged with."""
     if ev.stim is None:
         return None
-    T = np.eye(4) if ev.T_head_mri is None else inv_T(np.asarray(ev.T_head_mri, float))
+    # a general inverse: a registration may scale the template (inv_T is for rigid ones)
+    T = np.eye(4) if ev.T_head_mri is None else np.linalg.inv(np.asarray(ev.T_head_mri, float))
     return transform_points(T, ev.stim.point_head)
 
 

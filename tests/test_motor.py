@@ -208,3 +208,30 @@ def test_the_map_colours_grey_below_a_response_and_viridis_above() -> None:
     assert [tuple(x) for x in c[:2]] == [NO_RESPONSE] * 2
     assert tuple(c[2]) == tuple(RAMP[0]) and tuple(c[3]) == tuple(RAMP[-1]) == tuple(c[4])
     assert ">1500<" in legend_html(top) and "under 50" in legend_html(top)
+
+
+def test_the_pulse_map_is_in_the_mri_frame_of_each_pulse_even_a_scaled_one() -> None:
+    from navapp.anatomy import Anatomy
+    from navapp.motormap import point_mri, pulse_motor_map
+    from navapp.targeting import StimulationEvent, StimulationPoint
+
+    anatomy = Anatomy.load_template()
+    v = anatomy.cortex.vertices
+    T = np.diag([1.1, 0.95, 1.05, 1.0])
+    T[:3, 3] = [0.002, -0.01, 0.004]
+
+    def pulse(vertex: int, uv: float | None, pct: float = 60.0) -> StimulationEvent:
+        head = T[:3, :3] @ v[vertex] + T[:3, 3]
+        stim = StimulationPoint(head, np.array([0, 0, 1.0]), 0.0, 0.01, True, 0.01, None, "lh")
+        mep = None if uv is None else MepResult(uv, 20.0, 10.0, 2.0, None, (15.0, 50.0))
+        return StimulationEvent(0.0, np.eye(4), T, stim, None, None, None, None, mep=mep,
+                                intensity_pct_mso=pct)  # fmt: skip
+
+    pulses = [pulse(100, 900.0), pulse(100, 700.0), pulse(100, 800.0), pulse(5000, None)]
+    np.testing.assert_allclose(point_mri(pulses[0]), v[100], atol=1e-12)
+    view = pulse_motor_map(pulses, anatomy, 60.0)
+    assert view.pulse_index == (0, 1, 2)  # no MEP: not on the map
+    np.testing.assert_allclose(view.map.hotspot, v[100], atol=1e-12)
+    np.testing.assert_allclose(view.map.cog, v[100], atol=1e-9)  # on the cortex: itself
+    assert (view.threshold.responses, view.threshold.trials) == (3, 3)
+    assert view.to_json()["last_mep"]["pulse"] == 3

@@ -25,7 +25,7 @@ RAMP = np.array([(68, 1, 84), (59, 82, 139), (33, 145, 140), (94, 201, 98), (253
 NO_RESPONSE = (150, 150, 150)
 HOTSPOT = (255, 40, 160)
 COG = (255, 255, 255)
-LIFT_M = 0.0015  # points sit this far outside the cortex so the mesh does not hide them
+LIFT_M = 0.0035  # outside the cortex: neither the mesh nor a target's 3 mm sphere hides them
 
 
 def scale_max_uv(amplitudes_uv: np.ndarray) -> float:
@@ -118,7 +118,7 @@ class MotorMapNodes:
             "/head/motor/points",
             lifted(m.points).astype(np.float32),
             colours(m.amplitudes_uv, self.top_uv),
-            point_size=0.004,
+            point_size=0.005,
             point_shape="circle",
             point_shading="flat",
         )
