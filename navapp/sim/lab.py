@@ -115,9 +115,12 @@ class LabSim:
         return self
 
     def close(self) -> None:
+        """Stop both threads and destroy the outlets now (each holds listening ports; the
+        app that closes the sim may live on in a reference cycle until a collection)."""
         self._stop.set()
         for t in self._threads:
             t.join(timeout=3.0)
+        self._emg = self._markers = None
 
     def mep_uv(self, ev: StimulationEvent | None, intensity_pct_mso: float | None) -> float:
         """The MEP this pulse evokes: 0 without a stimulation point."""
@@ -135,6 +138,7 @@ class LabSim:
         import pylsl
 
         s = self.spec
+        markers = self._markers
         while not self._stop.wait(float(self.rng.uniform(*s.interval_s))):
             try:
                 ev = self.fire()
@@ -152,12 +156,13 @@ class LabSim:
             )
             self.pulses.append(pulse)
             self._queue.put(pulse)
-            self._markers.push_sample(["pulse"], t_lsl)
+            markers.push_sample(["pulse"], t_lsl)
 
     def _amplify(self) -> None:
         import pylsl
 
         s = self.spec
+        outlet = self._emg
         pending: list[SimPulse] = []
         next_t = pylsl.local_clock() - s.lag_s
         while not self._stop.wait(s.chunk_s):
@@ -172,7 +177,7 @@ class LabSim:
             for p in pending:
                 x += self._draw(p, t)
             pending = [p for p in pending if p.t_lsl + 0.2 > t[-1]]
-            self._emg.push_chunk(x.astype(np.float32)[:, None], t.tolist())
+            outlet.push_chunk(x.astype(np.float32)[:, None], t.tolist())
             next_t += n / s.rate_hz
 
     def _draw(self, p: SimPulse, t: np.ndarray) -> np.ndarray:
