@@ -172,7 +172,7 @@ def test_the_lab_sim_fills_the_motor_map_through_the_emg_inlet() -> None:
 
         assert wait_until(lambda: measured() >= 4, 90), (app.emg.status(), list(app.errors))
         rows = api(server, "/api/pulses")
-        assert all(r["label"] == "sim" and r["intensity_pct_mso"] == 60.0 for r in rows)
+        assert all(r["source"] == "sim" and r["intensity_pct_mso"] == 60.0 for r in rows)
         assert any(r["mep_uv"] is not None for r in rows)
         # What the simulated amplifier drew after each pulse is what the analysis measured.
         for r, drawn in zip(rows, sim.pulses, strict=False):
@@ -212,3 +212,31 @@ def test_the_simulated_mep_falls_off_with_the_distance_from_the_hotspot() -> Non
     assert sim.mep_uv(at(0.0), 40.0) < 0.1 * full  # below threshold intensity
     no_point = StimulationEvent(0.0, None, None, None, None, None, None, None)
     assert sim.mep_uv(no_point, 60.0) == 0.0
+
+
+def test_every_export_takes_pulses_with_accepted_and_rejected_meps(tmp_path) -> None:
+    import csv
+
+    from navapp.motor import MepResult
+    from navapp.session import Session, write_session_exports
+    from navapp.targeting import stimulation_event
+
+    anatomy = Anatomy.load_template()
+    s = Session(tmp_path)
+    coil = np.eye(4)
+    coil[:3, 3] = [-0.045, 0.0, 0.09]
+    coil[:3, :3] = np.diag([1.0, -1.0, -1.0])  # +z down into the head
+    for k in range(3):
+        ev = stimulation_event(float(k), anatomy, coil, None, time_unix=1e9 + k,
+                               intensity_pct_mso=60.0)  # fmt: skip
+        s.pulse(ev)
+    s.mep(s.state.pulses[0].seq, MepResult(812.0, 21.5, 12.0, 3.0, None, (15.0, 50.0)))
+    s.mep(s.state.pulses[1].seq, MepResult(500.0, 22.0, 90.0, 20.0, "background", (15.0, 50.0)))
+    paths = write_session_exports(
+        s.state, tmp_path / "out", ("navapp", "brainsight", "localite", "bids")
+    )
+    assert len(paths) >= 8
+    rows = list(csv.DictReader((tmp_path / "out/events.tsv").open(), delimiter="\t"))
+    assert [r["mep_amplitude_uv"] for r in rows] == ["812.0", "500.0", "n/a"]
+    assert [r["mep_rejected"] for r in rows] == ["0", "1", "n/a"]
+    assert [r["intensity_pct_mso"] for r in rows] == ["60.0"] * 3

@@ -105,7 +105,7 @@ def attach_emg(app: NavApp, spec: EmgSpec, settings: MepSettings = DEFAULT_MEP) 
 
 def attach_lab_sim(app: NavApp, seed: int = 1) -> Any:
     """The simulated stimulator and EMG amplifier (``sim/lab.py``) on this app: its pulses
-    are logged with ``log_pulse`` (label ``sim``), its EMG is read like a real amplifier's
+    are logged with ``log_pulse`` (source ``sim``), its EMG is read like a real amplifier's
     (``attach_emg`` on its stream). The hidden hotspot is 8 mm behind the first target's
     cortex point (the simulated operator rests the coil on the targets). Its streams'
     names end in the process id: two demos on one network never read each other's EMG."""
@@ -121,7 +121,7 @@ def attach_lab_sim(app: NavApp, seed: int = 1) -> Any:
     hotspot_mri = app.anatomy.cortex_index.nearest(near_mri[None, :]).point[0]
 
     async def log() -> Any:
-        return app.log_pulse("sim")
+        return app.log_pulse(source="sim")
 
     def fire() -> Any:
         if app.loop is None or app.loop.is_closed():
