@@ -6,7 +6,7 @@ from __future__ import annotations
 import csv
 import io
 import json
-from dataclasses import dataclass, fields, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +14,7 @@ import pytest
 
 from navapp.anatomy import Anatomy
 from navapp.geometry import make_T, so3_exp
+from navapp.motor import MepResult
 from navapp.session import (
     PULSE_COLUMNS,
     AcceptedRegistration,
@@ -33,7 +34,6 @@ from navapp.session.localite import (
     trigger_markers_xml,
 )
 from navapp.targeting import (
-    StimulationEvent,
     Target,
     coil_pose_for_target,
     stimulation_event,
@@ -336,24 +336,13 @@ def test_a_three_decimal_brainsight_file_is_read_as_a_rotation(
     assert abs(got.handle_mri @ got.axis_mri) < 1e-9
 
 
-@dataclass(frozen=True, eq=False)
-class PulseWithMep(StimulationEvent):
-    """A pulse as the EMG work records it (``mep``, ``intensity_pct_mso``), so the
-    exports' MEP cells are seen filled before that lands."""
-
-    mep: dict | None = None
-    intensity_pct_mso: float | None = None
-
-
 def test_mep_values_reach_every_export(
     tmp_path: Path, anatomy: Anatomy, targets: list[Target]
 ) -> None:
     st = session(tmp_path, anatomy, targets).state
-    mep = {"amplitude_uv": 812.5, "latency_ms": 22.4, "baseline_uv": 6.1, "rejected": False}
+    mep = MepResult(812.5, 22.4, 6.1, 1.5, None, (15.0, 50.0))
     p = st.pulses[0]
-    ev = PulseWithMep(**{f.name: getattr(p.event, f.name) for f in fields(p.event)}, mep=mep,
-                      intensity_pct_mso=55.0)  # fmt: skip
-    st.pulses[0] = replace(p, event=ev)
+    st.pulses[0] = replace(p, event=replace(p.event, mep=mep, intensity_pct_mso=55.0))
     row = next(csv.DictReader(io.StringIO(pulses_csv(st))))
     assert (row["mep_amplitude_uv"], row["mep_latency_ms"], row["mep_rejected"]) == (
         "812.5",

@@ -154,12 +154,7 @@ def event_rows(state: SessionState) -> list[dict[str, str]]:
             "mep_amplitude_uv": _num(x["mep_amplitude_uv"], 3),
             "mep_latency_ms": _num(x["mep_latency_ms"], 3),
             "mep_baseline_uv": _num(x["mep_baseline_uv"], 3),
-            # MepResult.rejected is the reason (None: accepted); no MEP at all: n/a
-            "mep_rejected": _num(
-                None
-                if x["mep_rejected"] is None and x["mep_amplitude_uv"] is None
-                else x["mep_rejected"] is not None
-            ),
+            "mep_rejected": _num(x["mep_rejected"]),
         }
         rows.append(row)
     return sorted(rows, key=lambda r: float(r["onset"]))

@@ -52,4 +52,7 @@ def pulse_extras(ev: StimulationEvent) -> dict[str, Any]:
     }
     for k in MEP_FIELDS:
         out[f"mep_{k}"] = _part(mep, k)
+    if mep is not None:  # ``MepResult.rejected`` is the reason (None: accepted): a flag here
+        why = out["mep_rejected"]
+        out["mep_rejected"] = why is not None and why is not False
     return out
