@@ -161,22 +161,6 @@ def _emg_options(args: argparse.Namespace) -> tuple[object, object]:
     return EmgSpec(name, args.emg_channel, by_type), settings
 
 
-def _add_emg_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--emg-lsl",
-        metavar="NAME",
-        help="EMG amplifier's LSL stream, by name (or type=EMG: the first stream of that "
-        "type): every pulse gets its MEP",
-    )
-    p.add_argument("--emg-channel", type=int, default=0, help="EMG channel (from 0; default 0)")
-    p.add_argument(
-        "--mep-window-ms",
-        default="15,50",
-        metavar="START,END",
-        help="MEP window after the pulse, ms (default 15,50)",
-    )
-
-
 def _cmd_export_session(args: argparse.Namespace) -> int:
     from navapp.session import FORMATS, open_session, write_session_exports
 
@@ -213,7 +197,7 @@ def _add_serve_options(p: argparse.ArgumentParser) -> None:
 
 
 def _add_lab_options(p: argparse.ArgumentParser) -> None:
-    """In the lab (README): pulses from the stimulator, LSL streams out."""
+    """In the lab (README): pulses from the stimulator, LSL streams out, the EMG in."""
     p.add_argument(
         "--trigger-serial",
         metavar="PORT",
@@ -243,6 +227,19 @@ def _add_lab_options(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="publish navapp-poses, navapp-stimulation and navapp-pulses on LSL",
     )
+    p.add_argument(
+        "--emg-lsl",
+        metavar="NAME",
+        help="EMG amplifier's LSL stream, by name (or type=EMG: the first stream of that "
+        "type): every pulse gets its MEP",
+    )
+    p.add_argument(
+        "--mep-window-ms",
+        default="15,50",
+        metavar="START,END",
+        help="MEP window after the pulse, ms (default 15,50)",
+    )
+    p.add_argument("--emg-channel", type=int, default=0, help="EMG channel (from 0; default 0)")
 
 
 def lab_options(args: argparse.Namespace):
@@ -330,7 +327,6 @@ def build_parser() -> argparse.ArgumentParser:
         "it exists (default: a fresh temporary folder)",
     )
     _add_lab_options(d)
-    _add_emg_options(d)
     d.add_argument(
         "--device",
         choices=("sim",),
@@ -353,7 +349,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_serve_options(r)
     _add_lab_options(r)
-    _add_emg_options(r)
     r.set_defaults(func=_cmd_run)
 
     x = sub.add_parser(
