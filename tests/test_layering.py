@@ -46,6 +46,8 @@ CORE = (
     "navapp.pipeline",
     "navapp.poses_jsonl",
     "navapp.pose_history",
+    "navapp.motor",
+    "navapp.motormap",
 )
 CORE_WITH_FILES = (
     "navapp.atomicio",
