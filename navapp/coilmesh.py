@@ -1,7 +1,11 @@
-"""The figure-8 coil as triangle meshes in the coil frame, and where its tag sits.
+"""The figure-8 coil as triangle meshes in the coil frame, and where its tags sit.
 
-Why here and not in the simulator: the live scene draws this coil and the simulator renders
-it, and the live app does not import the simulator (docs/design.md, *Layers*).
+Why here and not in the simulator: the live scene draws this coil, the simulator renders
+it and the print kit says where its stickers go, and neither of the others imports the
+simulator (docs/design.md, *Layers*). The coil carries one tag on a post (``CoilSpec``),
+or, with ``wing_tags`` (``MULTI_TAG_COIL``), one more on each wing, tilted outward: a
+side camera then sees a tag of its own, so the coil's pose is fused from several cameras
+instead of hanging on one oblique view of one small tag.
 """
 
 from __future__ import annotations
@@ -39,8 +43,35 @@ class MeshPart:
 
 
 @dataclass(frozen=True)
+class WingTag:
+    """A tag on a wedge glued to one wing's top face, its face turned outward (to that side's
+    camera) and back (away from the handle, to the front camera)."""
+
+    id: int
+    side: int  # +1: the left wing (+y), -1: the right wing (-y)
+    size_m: float = 0.028
+    outward_deg: float = 35.0  # face normal tilted from -z towards the wing's side
+    back_deg: float = 15.0  # and towards -x
+    x_m: float = -0.004  # tag centre along the handle axis
+    # tag centre from the coil's midline (|y|): far enough out that the wedge stays below
+    # the post tag's line of sight from the front
+    y_m: float = 0.050
+    plate_m: float = 0.036  # the wedge's top: the tag with its white border
+
+
+@dataclass(frozen=True)
+class CoilTag:
+    """One tag of the coil: what rig.json declares and where the sticker goes."""
+
+    id: int
+    size_m: float
+    T_coil_tag: Array  # (4, 4)
+    where: str  # for the print kit
+
+
+@dataclass(frozen=True)
 class CoilSpec:
-    """Figure-8 coil body and its tag mount, in the coil frame (see docs/design.md)."""
+    """Figure-8 coil body and its tag mounts, in the coil frame (see docs/design.md)."""
 
     wing_radius_m: float = 0.035
     wing_gap_m: float = 0.002  # between the two wings along y
@@ -56,20 +87,63 @@ class CoilSpec:
     mount_tilt_deg: float = 35.0  # tag normal tilted from -z towards -x (away from the handle)
     mount_plate_m: float = 0.044  # edge of the square plate carrying the tag
     mount_plate_thickness_m: float = 0.003
+    wing_tags: tuple[WingTag, ...] = ()  # more tags, on the wings (MULTI_TAG_COIL)
+
+
+# The multi-tag coil: the post tag and 28 mm tags 7 and 8 on the left and right wings.
+MULTI_TAG_COIL = CoilSpec(wing_tags=(WingTag(7, +1), WingTag(8, -1)))
 
 
 def _box(extents: Array, T: Array) -> trimesh.Trimesh:
     return trimesh.creation.box(extents=extents, transform=T)
 
 
-def figure8_coil(spec: CoilSpec) -> tuple[list[MeshPart], Array]:
-    """Parts of a figure-8 coil and ``T_coil_tag`` of its tag, in the coil frame.
+def _face_frame(normal: Array, up: Array) -> Array:
+    """``R`` of a tag whose face points along ``normal`` with ``up`` (projected) up its image."""
+    z = normal / np.linalg.norm(normal)
+    y = up - (up @ z) * z
+    y /= np.linalg.norm(y)
+    return np.column_stack([np.cross(y, z), y, z])
+
+
+def _wing_tag(spec: CoilSpec, w: WingTag) -> tuple[list[MeshPart], CoilTag]:
+    """The wedge on one wing and its tag: the wedge's top rests on the wing's top face."""
+    a, b = np.radians(w.outward_deg), np.radians(w.back_deg)
+    R = _face_frame(
+        np.array([-np.sin(b), w.side * np.sin(a) * np.cos(b), -np.cos(a) * np.cos(b)]),
+        np.array([-1.0, 0.0, 0.0]),
+    )
+    t = spec.mount_plate_thickness_m
+    half = w.plate_m / 2
+    # lowest point of the top plate (largest z: nearest the head) on the wing's face
+    drop = half * (abs(R[2, 0]) + abs(R[2, 1])) + t / 2 * abs(R[2, 2])
+    centre = np.array([w.x_m, w.side * w.y_m, -spec.thickness_m - drop])
+    name = "wing_left" if w.side > 0 else "wing_right"
+    plate = _box([w.plate_m, w.plate_m, t], make_T(R, centre))
+    # the wedge under it: its top stays under the tilted plate (a narrow block, half as high)
+    block_c = centre + [0.0, 0.0, 0.75 * drop]
+    block = _box([0.4 * w.plate_m, 0.4 * w.plate_m, 0.5 * drop], make_T(np.eye(3), block_c))
+    parts = [
+        MeshPart.from_trimesh(f"{name}_wedge_top", plate, (0.30, 0.30, 0.31)),
+        MeshPart.from_trimesh(f"{name}_wedge", block, (0.22, 0.22, 0.22)),
+    ]
+    side = "left (+y)" if w.side > 0 else "right (-y)"
+    where = (
+        f"{side} wing, on a wedge: face {w.outward_deg:g} deg outward and {w.back_deg:g} deg "
+        "away from the handle; top edge away from the handle"
+    )
+    return parts, CoilTag(w.id, w.size_m, make_T(R, centre + (t / 2 + 0.0005) * R[:, 2]), where)
+
+
+def figure8_coil(spec: CoilSpec) -> tuple[list[MeshPart], tuple[CoilTag, ...]]:
+    """Parts of a figure-8 coil and its tags (``T_coil_tag``), in the coil frame.
 
     Coil frame (docs/design.md): origin at the centre of the scalp-facing surface, +z into the
     head, +x along the handle. The wings lie side by side along y; everything else is at
-    z < 0. The tag sits on a plate raised on a post above the junction of the wings and
+    z < 0. The first tag sits on a plate raised on a post above the junction of the wings and
     tilted away from the handle (towards the patient's face when the handle points
-    backwards), where front and side cameras see it in most coil poses.
+    backwards), where front and side cameras see it in most coil poses; ``wing_tags`` add
+    one on a wedge on each wing.
     """
     r, th = spec.wing_radius_m, spec.thickness_m
     parts: list[MeshPart] = []
@@ -103,5 +177,20 @@ def figure8_coil(spec: CoilSpec) -> tuple[list[MeshPart], Array]:
     post_c = [spec.mount_x_m, 0.0, (z_top - th) / 2]
     post = _box([2 * post_half, 2 * post_half, -th - z_top], make_T(np.eye(3), post_c))
     parts.append(MeshPart.from_trimesh("mount_post", post, (0.22, 0.22, 0.22)))
-    T_coil_tag = make_T(R_tag, plate_centre + (t / 2 + 0.0005) * z_tag)
-    return parts, T_coil_tag
+    post_where = (
+        f"on the post over the wings' junction, {1000 * spec.mount_height_m:g} mm up, face "
+        f"{spec.mount_tilt_deg:g} deg away from the handle; top edge away from the handle"
+    )
+    tags = [
+        CoilTag(
+            spec.tag_id,
+            spec.tag_size_m,
+            make_T(R_tag, plate_centre + (t / 2 + 0.0005) * z_tag),
+            post_where,
+        )
+    ]
+    for w in spec.wing_tags:
+        wing_parts, tag = _wing_tag(spec, w)
+        parts += wing_parts
+        tags.append(tag)
+    return parts, tuple(tags)

@@ -167,9 +167,9 @@ class SimScene:
         self.T_world_head_rest = make_T(R_rest, p.head_rest_position_world)
 
         self.head = HeadModel.from_spec(p.head, np.random.default_rng([self.seed, 11]))
-        coil_parts, T_coil_tag = figure8_coil(p.coil)
+        coil_parts, coil_tag_mounts = figure8_coil(p.coil)
         head_tags = [TagSpec(t.id, t.size_m, place_head_tag(self.head, t)) for t in p.head_tags]
-        coil_tags = [TagSpec(p.coil.tag_id, p.coil.tag_size_m, T_coil_tag)]
+        coil_tags = [TagSpec(t.id, t.size_m, t.T_coil_tag) for t in coil_tag_mounts]
 
         self.head_sway = HeadSway.random(
             np.random.default_rng([self.seed, 12]),
