@@ -30,6 +30,7 @@ PRESETS = (
     "coilhandle",
     "unsync",
     "unsync-sync",
+    "paper-multitag",
 )
 
 

@@ -2,8 +2,9 @@
 
 All use the template scalp placed in the head by a known similarity transform (the
 ``registration`` preset's head: a registration has something to recover) and the
-paper preset's three cameras, with no hands or covered lenses (the paper measured in
-a lab). Coil positions are given by 10-10 labels of the template, so "on C3" means the
+three cameras most presets share (``OBLIQUE_CAMERAS``: front-left, front-right, behind;
+the README's figures were measured on them), with no hands or covered lenses (the paper
+measured in a lab). Coil positions are given by 10-10 labels of the template, so "on C3" means the
 same on the simulated head and in the registered brain.
 """
 
@@ -17,7 +18,7 @@ from navapp.anatomy import Anatomy
 from navapp.geometry import transform_points
 from navapp.sim.bodies import T_head_mesh
 from navapp.sim.presets import (
-    PAPER_CAMERAS,
+    OBLIQUE_CAMERAS,
     REGISTRATION_HEAD,
     SHORT_DIGITIZATION,
     STILL,
@@ -106,7 +107,7 @@ def _base(name: str) -> SimParams:
 def reprojection_scene(anatomy: Anatomy, distance_m: float) -> SimParams:
     """The three cameras moved to ``distance_m`` from the tags (the head centre lies about
     8 cm further), the head swaying, the coil on one target."""
-    cams = tuple(replace(c, distance_m=distance_m + 0.08) for c in PAPER_CAMERAS)
+    cams = tuple(replace(c, distance_m=distance_m + 0.08) for c in OBLIQUE_CAMERAS)
     return replace(
         _base(f"paper-reprojection-{round(1000 * distance_m)}mm"),
         cameras=cams,

@@ -13,7 +13,7 @@ import math
 from dataclasses import dataclass, field, replace
 
 from navapp.anatomy.model import TEMPLATE_DIR
-from navapp.coilmesh import CoilSpec
+from navapp.coilmesh import MULTI_TAG_COIL, CoilSpec
 
 Vec3 = tuple[float, float, float]
 
@@ -233,7 +233,8 @@ class Events:
     templates: tuple[EventTemplate, ...] = ()
 
 
-PAPER_CAMERAS = (
+# The rig most presets were tuned on: front-left, front-right and behind right of the head.
+OBLIQUE_CAMERAS = (
     CameraSpec(
         "cam0",
         distance_m=0.45,
@@ -266,6 +267,14 @@ PAPER_CAMERAS = (
     ),
 )
 
+# The paper's placement (Hu et al.): one camera in front of the patient and one at each
+# side, at 0.50-0.60 m from the head centre (the paper's 300-750 mm), with the same lenses.
+PAPER_CAMERAS = (
+    replace(OBLIQUE_CAMERAS[0], distance_m=0.50, azimuth_deg=0.0, elevation_deg=25.0),
+    replace(OBLIQUE_CAMERAS[1], distance_m=0.55, azimuth_deg=90.0, elevation_deg=30.0),
+    replace(OBLIQUE_CAMERAS[2], distance_m=0.60, azimuth_deg=-90.0, elevation_deg=30.0),
+)
+
 HEAD_TAGS = (
     HeadTagSpec(0, "cheek_left", (-0.60, 0.72, -0.30)),
     HeadTagSpec(1, "cheek_right", (0.60, 0.72, -0.30)),
@@ -288,7 +297,7 @@ class SimParams:
     """All parameters of one synthetic scene (the seed only picks random details)."""
 
     name: str
-    cameras: tuple[CameraSpec, ...] = PAPER_CAMERAS
+    cameras: tuple[CameraSpec, ...] = OBLIQUE_CAMERAS
     head: HeadSpec = field(default_factory=HeadSpec)
     head_tags: tuple[HeadTagSpec, ...] = HEAD_TAGS
     coil: CoilSpec = field(default_factory=CoilSpec)
@@ -338,20 +347,20 @@ PAPER_EVENTS = Events(
 
 HARD_CAMERAS = (
     replace(
-        PAPER_CAMERAS[0],
+        OBLIQUE_CAMERAS[0],
         distance_m=0.62,
         elevation_deg=34.0,
         principal_offset_px=(6.1, -4.3),
         dist=(-0.34, 0.14, 0.0021, -0.0015, -0.025),
     ),
     replace(
-        PAPER_CAMERAS[1],
+        OBLIQUE_CAMERAS[1],
         distance_m=0.70,
         principal_offset_px=(-5.2, 6.4),
         dist=(-0.29, 0.10, -0.0018, 0.0024, -0.012),
     ),
     replace(
-        PAPER_CAMERAS[2],
+        OBLIQUE_CAMERAS[2],
         distance_m=0.80,
         principal_offset_px=(4.0, 5.5),
         dist=(-0.36, 0.16, 0.0012, 0.0019, -0.025),
@@ -384,7 +393,11 @@ UNSYNC_MOTION = Motion(dwell_frames=(15, 25), move_frames=(24, 32), first_dwell_
 FREE_RUNNING = CameraClocks(free_running=True, jitter_ms=(1.0, 3.0), readout_ms=(20.0, 30.0))
 
 PRESETS: dict[str, SimParams] = {
-    "paper": SimParams("paper", events=PAPER_EVENTS),
+    "paper": SimParams("paper", cameras=PAPER_CAMERAS, events=PAPER_EVENTS),
+    # The paper's rig with the multi-tag coil (a tag on each wing besides the post's).
+    "paper-multitag": SimParams(
+        "paper-multitag", cameras=PAPER_CAMERAS, coil=MULTI_TAG_COIL, events=PAPER_EVENTS
+    ),
     "registration": SimParams(
         "registration",
         head=REGISTRATION_HEAD,
