@@ -40,8 +40,16 @@ from navapp.calibration.intrinsics import (
     save_calibration,
 )
 from navapp.calibration.layout import coil_centre_from_pivot, estimate_layout
+from navapp.coilmesh import MULTI_TAG_COIL, CoilSpec
 from navapp.config import Rig, RigError, load_rig, save_rig
-from navapp.printkit import DEFAULT_DPI, PAGE_SIZES_MM, parse_ids, print_tags
+from navapp.printkit import (
+    DEFAULT_DPI,
+    PAGE_SIZES_MM,
+    PrintError,
+    parse_ids,
+    print_coil_kit,
+    print_tags,
+)
 from navapp.recording import Recording
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp")
@@ -274,12 +282,26 @@ def _cmd_apply(args: argparse.Namespace) -> int:
     return 0
 
 
+COIL_KITS = {"single": CoilSpec(), "multi": MULTI_TAG_COIL}
+
+
 def _cmd_print_tags(args: argparse.Namespace) -> int:
+    how = "vector PDF" if Path(args.out).suffix.lower() == ".pdf" else f"{args.dpi:g} dpi"
+    if args.coil:
+        if args.ids or args.size_mm:
+            raise PrintError("--coil prints the coil's own tags and sizes: drop --ids/--size-mm")
+        paths = print_coil_kit(COIL_KITS[args.coil], args.out, dpi=args.dpi, page=args.page)
+        print(
+            f"wrote {', '.join(map(str, paths))}: the {args.coil}-tag coil's kit ({how}), each "
+            "tag beside its mount; print at 100 % and check the 100 mm bar"
+        )
+        return 0
+    if not args.ids or args.size_mm is None:
+        raise PrintError("print-tags: give --ids and --size-mm, or --coil single|multi")
     ids = parse_ids(args.ids)
     paths = print_tags(
         ids, args.size_mm * 1e-3, args.out, dpi=args.dpi, page=args.page, labels=not args.no_labels
     )
-    how = "vector PDF" if Path(args.out).suffix.lower() == ".pdf" else f"{args.dpi:g} dpi"
     print(
         f"wrote {', '.join(map(str, paths))}: {len(ids)} tag36h11 tags, black square "
         f"{args.size_mm:g} mm ({how}); print at 100 % and check the 100 mm bar"
@@ -605,12 +627,13 @@ def add_print_parser(subparsers: argparse._SubParsersAction) -> None:
     """``navapp print-tags`` and ``navapp print-board``."""
     pages = (*PAGE_SIZES_MM, "fit")
     t = subparsers.add_parser("print-tags", help="a PDF/PNG sheet of tag36h11 tags at true size")
-    t.add_argument("--ids", required=True, help="ids and ranges, e.g. 0-4,10")
+    t.add_argument("--ids", help="ids and ranges, e.g. 0-4,10")
+    t.add_argument("--size-mm", type=float, help="edge of the black square (8 of the 10 cells), mm")
     t.add_argument(
-        "--size-mm",
-        type=float,
-        required=True,
-        help="edge of the black square (8 of the 10 cells), mm",
+        "--coil",
+        choices=tuple(COIL_KITS),
+        help="instead of --ids/--size-mm: the coil's kit, each tag at its size beside where it "
+        "goes (multi: the post tag and one on each wing)",
     )
     t.add_argument("--out", required=True, help=".pdf (vector) or .png")
     t.add_argument("--dpi", type=float, default=DEFAULT_DPI, help="PNG resolution")

@@ -8,6 +8,10 @@ rasterised at a stated DPI that is written into the file (``pHYs`` chunk). Cell 
 are snapped to whole pixels relative to each block's origin, so a black square of
 ``s`` metres is ``round(s * dpi / 0.0254)`` pixels wide: within half a pixel of true.
 
+A body's kit (``navapp print-tags --coil multi``) puts each of its tags at its own size
+beside where it goes: with several tags on one body, a sticker on the wrong mount is a
+wrong layout, not a wrong id.
+
 Tag image: OpenCV's ``DICT_APRILTAG_36h11`` marker (8x8 cells with its black border)
 plus one white cell around it; ``size_m`` is the black square, 8 of the 10 cells
 (docs/design.md). The label under each tag marks the bottom of the printed image.
@@ -26,6 +30,7 @@ import cv2
 import numpy as np
 
 from navapp import atomicio
+from navapp.coilmesh import CoilSpec, figure8_coil
 from navapp.errors import UserError
 
 INCH_M = 0.0254
@@ -204,6 +209,97 @@ def tag_sheet(
                 )
         pages.append(Page(width, height, tuple(blocks), tuple(rects), tuple(texts)))
     return pages
+
+
+@dataclass(frozen=True)
+class PlacedTag:
+    """A tag of a body's kit: its id, black-square edge and where it goes (lines of text)."""
+
+    id: int
+    size_m: float
+    where: tuple[str, ...]
+
+
+def _kit_header(title: str, margin_m: float) -> tuple[list[Rect], list[Label]]:
+    note = "Print at 100 % / actual size, no fit-to-page; black square = the size given."
+    bar_rects, bar_label = scale_bar(margin_m, margin_m + 12e-3, SCALE_BAR_M)
+    labels = [
+        Label(margin_m, margin_m + 3e-3, 3e-3, title),
+        Label(margin_m, margin_m + 7.5e-3, 2.5e-3, note),
+        bar_label,
+    ]
+    return bar_rects, labels
+
+
+def kit_sheet(
+    title: str, tags: Sequence[PlacedTag], *, page: str = "a4", margin_m: float = 0.010
+) -> list[Page]:
+    """One row per tag: the tag at its own size, its id, size and placement to its right."""
+    width, height = page_size_m(page)
+    top, text_h, gap = margin_m + 16e-3, 3.0e-3, 6e-3
+    rows: list[list[tuple[PlacedTag, float]]] = [[]]  # per page: (tag, y of its row)
+    y = top
+    for tag in tags:
+        if not 0.003 <= tag.size_m <= 0.5:
+            raise PrintError(f"tag {tag.id}: {tag.size_m * 1e3:g} mm is not a plausible size")
+        row_h = max(1.25 * tag.size_m, (len(tag.where) + 1) * 1.6 * text_h)
+        if y + row_h > height - margin_m and rows[-1]:
+            rows.append([])
+            y = top
+        if y + row_h > height - margin_m or 1.25 * tag.size_m + gap > width - 2 * margin_m:
+            raise PrintError(f"tag {tag.id}: {tag.size_m * 1e3:g} mm does not fit on {page}")
+        rows[-1].append((tag, y))
+        y += row_h + gap
+    pages = []
+    for page_rows in rows:
+        rects, texts = _kit_header(title, margin_m)
+        blocks = []
+        for tag, y in page_rows:
+            cell = tag.size_m / 8.0
+            blocks.append(CellBlock(margin_m, y, cell, tag_cells(tag.id)))
+            rects += outline(margin_m, y, 10 * cell, 10 * cell, 0.15e-3)
+            x_text = margin_m + 10 * cell + gap
+            lines = (f"id {tag.id}  {tag.size_m * 1e3:g} mm", *tag.where)
+            texts += [
+                Label(x_text, y + (k + 1) * 1.6 * text_h, text_h, line)
+                for k, line in enumerate(lines)
+            ]
+        pages.append(Page(width, height, tuple(blocks), tuple(rects), tuple(texts)))
+    return pages
+
+
+def coil_kit(spec: CoilSpec) -> list[PlacedTag]:
+    """The coil's tags (``coilmesh.figure8_coil``) with where each goes, in words and in the
+    coil frame that rig.json declares."""
+    _, tags = figure8_coil(spec)
+    out = []
+    for t in tags:
+        c_mm = 1000.0 * t.T_coil_tag[:3, 3]
+        n = t.T_coil_tag[:3, 2]
+        out.append(
+            PlacedTag(
+                t.id,
+                t.size_m,
+                (
+                    t.where,
+                    f"centre at x {c_mm[0]:+.1f}, y {c_mm[1]:+.1f}, z {c_mm[2]:+.1f} mm, face "
+                    f"towards ({n[0]:+.2f}, {n[1]:+.2f}, {n[2]:+.2f}), coil frame",
+                    "(coil frame: origin at the scalp-facing centre, +x along the handle, "
+                    "+z into the head)",
+                ),
+            )
+        )
+    return out
+
+
+def print_coil_kit(
+    spec: CoilSpec, out: str | Path, *, dpi: float = DEFAULT_DPI, page: str = "a4"
+) -> list[Path]:
+    """Write the coil's kit page (every tag at its size and where it goes); returns the files."""
+    kit = coil_kit(spec)
+    ids = ",".join(str(t.id) for t in kit)
+    title = f"navapp coil kit: tag36h11 ids {ids}, each on its own mount"
+    return write_pages(kit_sheet(title, kit, page=page), out, dpi=dpi, title=title)
 
 
 # ---------------------------------------------------------------- raster (PNG)
