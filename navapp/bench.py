@@ -84,6 +84,8 @@ class RunFigures:
     # the output's own 1-sigma of the coil-in-head position, beside each translation error
     sigma_mm: list[float] = field(default_factory=list)
     coverage: dict[str, float] = field(default_factory=dict)
+    # per frame with a coil pose: how many cameras it was fused from (bodies.coil.cameras)
+    coil_cameras: list[int] = field(default_factory=list)
     frame_ms: list[float] = field(default_factory=list)
     extra: dict = field(default_factory=dict)
 
@@ -112,6 +114,13 @@ class RunFigures:
             "beyond_3_sigma": int(np.sum(err > 3 * sig)),
             "over_5mm_at_sigma_under_1mm": int(np.sum((err > 5) & (sig < 1))),
         }
+
+    def coil_multi_camera_pct(self) -> float:
+        """Share of the coil's poses fused from two or more cameras (issue 14: one oblique
+        view of one small tag otherwise decides the depth)."""
+        if not self.coil_cameras:
+            return float("nan")
+        return 100.0 * float(np.mean(np.asarray(self.coil_cameras) >= 2))
 
     def to_json(self) -> dict:
         t, r, p = (
@@ -144,6 +153,7 @@ class RunFigures:
                 zip(("max_axis_std", "std_3d"), self.precision_mm(), strict=True)
             ),
             "coverage_pct": self.coverage,
+            "coil_fused_from_2_or_more_cameras_pct": self.coil_multi_camera_pct(),
             "overconfident": self.overconfident(),
             "frame_set_ms": {"median": ms[0], "p95": ms[1]},
             **self.extra,
@@ -171,9 +181,10 @@ class BenchReport:
         head = (
             "| preset | detector | fusion | coil-in-head trans mm (med/p95) | rot deg (med/p95) "
             "| +20 mm point mm (med/p95) | precision mm (axis/3D) | coverage % (head/coil) "
-            "| errors > 3 sigma (> 5 mm at sigma < 1 mm) | ms per frame set (med/p95) |"
+            "| coil from >= 2 cameras % | errors > 3 sigma (> 5 mm at sigma < 1 mm) "
+            "| ms per frame set (med/p95) |"
         )
-        rows = [head, "|" + "---|" * 10]
+        rows = [head, "|" + "---|" * 11]
         for r in self.runs:
             j = r.to_json()
             f = _med_p95_formatter(j)
@@ -185,7 +196,8 @@ class BenchReport:
             rows.append(
                 f"| {r.preset} | {r.detector} | {r.fusion} | {f('coil_in_head_translation_mm')} "
                 f"| {f('coil_in_head_rotation_deg')} | {f('point_20mm_along_coil_z_mm')} "
-                f"| {prec_s} | {cov} | {over} | {f('frame_set_ms', 1)} |"
+                f"| {prec_s} | {cov} | {r.coil_multi_camera_pct():.1f} | {over} "
+                f"| {f('frame_set_ms', 1)} |"
             )
         return "\n".join(rows) + "\n\n" + self.motion_table() + f"\n\nmachine: {self.machine}"
 
@@ -223,6 +235,9 @@ def evaluate(rec: Path, poses_jsonl: Path, figures: RunFigures, rig) -> None:
         tr = truth.get(fr)
         if tr is None:
             continue
+        coil = (est.get("bodies") or {}).get("coil")
+        if coil is not None:
+            figures.coil_cameras.append(len(coil["cameras"]))
         if fr in vis:
             for b in rig.bodies:
                 if body_visible(vis[fr], tag_ids[b]):
