@@ -69,6 +69,11 @@ def body_visible(vis_frame: dict, tag_ids: set[int]) -> bool:
     return False
 
 
+def occluded(vis_frame: dict) -> bool:
+    """True if some camera had a hand before it or its lens covered in this frame."""
+    return any(c.get("blocked") or c.get("hand") for c in vis_frame["cameras"].values())
+
+
 @dataclass
 class RunFigures:
     preset: str
@@ -84,8 +89,10 @@ class RunFigures:
     # the output's own 1-sigma of the coil-in-head position, beside each translation error
     sigma_mm: list[float] = field(default_factory=list)
     coverage: dict[str, float] = field(default_factory=dict)
-    # per frame with a coil pose: how many cameras it was fused from (bodies.coil.cameras)
+    # per frame with a coil pose: how many cameras it was fused from (bodies.coil.cameras),
+    # and whether some camera had a hand before it or its lens covered (truth/visibility)
     coil_cameras: list[int] = field(default_factory=list)
+    coil_frame_occluded: list[bool] = field(default_factory=list)
     frame_ms: list[float] = field(default_factory=list)
     extra: dict = field(default_factory=dict)
 
@@ -115,12 +122,15 @@ class RunFigures:
             "over_5mm_at_sigma_under_1mm": int(np.sum((err > 5) & (sig < 1))),
         }
 
-    def coil_multi_camera_pct(self) -> float:
+    def coil_multi_camera_pct(self, unoccluded_only: bool = False) -> float:
         """Share of the coil's poses fused from two or more cameras (issue 14: one oblique
-        view of one small tag otherwise decides the depth)."""
-        if not self.coil_cameras:
-            return float("nan")
-        return 100.0 * float(np.mean(np.asarray(self.coil_cameras) >= 2))
+        view of one small tag otherwise decides the depth); ``unoccluded_only``: of the
+        frames in which no camera had a hand before it or its lens covered, which tells the
+        rig's and the coil's design apart from the scripted occlusions."""
+        n = np.asarray(self.coil_cameras)
+        if unoccluded_only:
+            n = n[~np.asarray(self.coil_frame_occluded, bool)]
+        return 100.0 * float(np.mean(n >= 2)) if len(n) else float("nan")
 
     def to_json(self) -> dict:
         t, r, p = (
@@ -153,7 +163,10 @@ class RunFigures:
                 zip(("max_axis_std", "std_3d"), self.precision_mm(), strict=True)
             ),
             "coverage_pct": self.coverage,
-            "coil_fused_from_2_or_more_cameras_pct": self.coil_multi_camera_pct(),
+            "coil_fused_from_2_or_more_cameras_pct": {
+                "all": self.coil_multi_camera_pct(),
+                "unoccluded": self.coil_multi_camera_pct(unoccluded_only=True),
+            },
             "overconfident": self.overconfident(),
             "frame_set_ms": {"median": ms[0], "p95": ms[1]},
             **self.extra,
@@ -181,8 +194,8 @@ class BenchReport:
         head = (
             "| preset | detector | fusion | coil-in-head trans mm (med/p95) | rot deg (med/p95) "
             "| +20 mm point mm (med/p95) | precision mm (axis/3D) | coverage % (head/coil) "
-            "| coil from >= 2 cameras % | errors > 3 sigma (> 5 mm at sigma < 1 mm) "
-            "| ms per frame set (med/p95) |"
+            "| coil from >= 2 cameras % (all / unoccluded) "
+            "| errors > 3 sigma (> 5 mm at sigma < 1 mm) | ms per frame set (med/p95) |"
         )
         rows = [head, "|" + "---|" * 11]
         for r in self.runs:
@@ -192,11 +205,12 @@ class BenchReport:
             prec_s = f"{prec[0]:.4f} / {prec[1]:.4f}" if r.preset == "static" else "-"
             cov = " / ".join(f"{r.coverage.get(b, float('nan')):.1f}" for b in ("head", "coil"))
             o = j["overconfident"]
+            multi = j["coil_fused_from_2_or_more_cameras_pct"]
             over = f"{o['beyond_3_sigma']} of {j['evaluated']} ({o['over_5mm_at_sigma_under_1mm']})"
             rows.append(
                 f"| {r.preset} | {r.detector} | {r.fusion} | {f('coil_in_head_translation_mm')} "
                 f"| {f('coil_in_head_rotation_deg')} | {f('point_20mm_along_coil_z_mm')} "
-                f"| {prec_s} | {cov} | {r.coil_multi_camera_pct():.1f} | {over} "
+                f"| {prec_s} | {cov} | {multi['all']:.1f} / {multi['unoccluded']:.1f} | {over} "
                 f"| {f('frame_set_ms', 1)} |"
             )
         return "\n".join(rows) + "\n\n" + self.motion_table() + f"\n\nmachine: {self.machine}"
@@ -238,6 +252,7 @@ def evaluate(rec: Path, poses_jsonl: Path, figures: RunFigures, rig) -> None:
         coil = (est.get("bodies") or {}).get("coil")
         if coil is not None:
             figures.coil_cameras.append(len(coil["cameras"]))
+            figures.coil_frame_occluded.append(fr in vis and occluded(vis[fr]))
         if fr in vis:
             for b in rig.bodies:
                 if body_visible(vis[fr], tag_ids[b]):
