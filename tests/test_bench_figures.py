@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from navapp.bench import RunFigures, evaluate
 from navapp.config import rig_from_dict
@@ -62,3 +63,26 @@ def test_errors_are_split_into_in_motion_and_still(tmp_path, rig_dict) -> None:
     assert np.allclose(fig.p20_still_err_mm, [0.1] * 3)
     assert np.allclose(fig.p20_moving_err_mm, [1.0] * 4)
     assert fig.to_json()["point_20mm_moving_mm"]["frames"] == 4
+
+
+def test_share_of_coil_poses_from_two_or_more_cameras(tmp_path, rig_dict) -> None:
+    """bodies.coil.cameras per frame; the unoccluded share leaves out frames in which some
+    camera had a hand before it or its lens covered (truth/visibility.jsonl)."""
+    rig = rig_from_dict(rig_dict)
+    (tmp_path / "truth").mkdir()
+    cameras = [["cam0", "cam1"], ["cam0"], ["cam1"], None, ["cam0", "cam1", "cam2"]]
+    hands = [False, True, False, False, False]
+    truth, vis, poses = [], [], []
+    for f, (cams, hand) in enumerate(zip(cameras, hands, strict=True)):
+        truth.append({"frame": f, "T_head_coil": np.eye(4).tolist()})
+        cam_vis = {"cam0": {"blocked": False, "hand": hand, "tags": {}}}
+        vis.append({"frame": f, "cameras": cam_vis})
+        coil = None if cams is None else {"cameras": cams, "tags": [4]}
+        poses.append({"frame": f, "T_head_coil": None, "bodies": {"head": None, "coil": coil}})
+    for name, rows in (("truth/poses", truth), ("truth/visibility", vis), ("poses", poses)):
+        (tmp_path / f"{name}.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    fig = RunFigures("p", "apriltag", "joint", len(cameras))
+    evaluate(tmp_path, tmp_path / "poses.jsonl", fig, rig)
+    assert fig.coil_cameras == [2, 1, 1, 3]
+    shares = fig.to_json()["coil_fused_from_2_or_more_cameras_pct"]
+    assert shares == pytest.approx({"all": 50.0, "unoccluded": 100.0 * 2 / 3})
