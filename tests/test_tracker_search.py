@@ -37,7 +37,10 @@ def test_every_camera_searches_its_full_image_on_the_first_frame(rec) -> None:
     assert results[0].T_world("head") is not None
     later = results[-1].cameras
     assert {c: r.search for c, r in later.items()} == dict.fromkeys(later, "roi")
-    assert [len(r.views) for r in later.values()] == [len(r.views) for r in first.values()]
+    # Windows search undecimated: they find every tag the full search found, and oblique
+    # ones it missed (the front camera's cheek tags at 72 deg on the paper's placement).
+    found = {c: (len(first[c].views), len(r.views)) for c, r in later.items()}
+    assert all(n_later >= n_first for n_first, n_later in found.values()), found
 
 
 # On `hard` (seed 1) the coil is tracked at frame 118, then blurred by a quick move (8-15 px)

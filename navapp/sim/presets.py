@@ -268,11 +268,14 @@ OBLIQUE_CAMERAS = (
 )
 
 # The paper's placement (Hu et al.): one camera in front of the patient and one at each
-# side, at 0.50-0.60 m from the head centre (the paper's 300-750 mm), with the same lenses.
+# side, 0.45-0.50 m from the head centre (the paper's 300-750 mm), with the same lenses.
+# The side cameras stand 10 deg forward of the ears and 20 deg up, where they see the cheek
+# tags at about 50 deg (at the ears and 30 deg up: 63 deg, and often not detected); a side
+# camera sees one head tag, so it stands nearer than the front one.
 PAPER_CAMERAS = (
     replace(OBLIQUE_CAMERAS[0], distance_m=0.50, azimuth_deg=0.0, elevation_deg=25.0),
-    replace(OBLIQUE_CAMERAS[1], distance_m=0.55, azimuth_deg=90.0, elevation_deg=30.0),
-    replace(OBLIQUE_CAMERAS[2], distance_m=0.60, azimuth_deg=-90.0, elevation_deg=30.0),
+    replace(OBLIQUE_CAMERAS[1], distance_m=0.45, azimuth_deg=80.0, elevation_deg=20.0),
+    replace(OBLIQUE_CAMERAS[2], distance_m=0.50, azimuth_deg=-80.0, elevation_deg=20.0),
 )
 
 HEAD_TAGS = (
