@@ -43,8 +43,9 @@ MIN_STEP_DN = 20.0  # an edge fainter than this (grey levels) is not measured
 # corners by up to millimetres (0.77 mm at 1.4x exposure, tests/test_refine.py). On clean
 # images the shift is under 0.01 px and AprilTag 3.4's corners are the better estimate
 # (0.04 mm against the edge fit's 0.15 mm 5 cm behind the tag; on the independent
-# renderer 0.07 against 0.25 mm at the coil's +20 mm point). On the `paper` preset the
-# views with shifts under 0.03 px had better corners, those above 0.06 px a better fit;
+# renderer 0.07 against 0.25 mm at the coil's +20 mm point). On the earlier `paper` preset (the
+# rig of OBLIQUE_CAMERAS) the views with shifts under 0.03 px had better corners, those above
+# 0.06 px a better fit;
 # in the tracker 0.06 gave the better median there (+20 mm point 0.035 mm against 0.063).
 MIN_SHIFT_PX = 0.06
 MAX_EDGE_RMS_PX = 0.3  # worse fits (dark, noisy, blurred tags) keep the detector's corners
