@@ -388,7 +388,7 @@ STILL = Motion(
 )
 HANDLE_MARK_COIL = (0.06, 0.0, 0.0)
 
-# Free-running webcams on the paper's rig: the coil moved between targets at 50-100 mm/s
+# Free-running webcams on the rig most presets share: the coil moved between targets at 50-100 mm/s
 # (mean speed of a move; 54-81 mm in 0.8-1.1 s), with short dwells, so a 150-frame
 # recording is mostly motion. ``unsync-sync`` is the same motion seen by synchronized
 # global-shutter cameras: what the unsynchronized tracking is compared with.
