@@ -150,6 +150,15 @@ navapp.onKey = (e) => {
   }
 };
 document.getElementById("pulse")?.addEventListener("click", navapp.pulse);
+// Over https the certificate is self-signed: beside the QR code its SHA-256 fingerprint, for
+// the tablet's user to compare before accepting it.
+const fingerprint = document.getElementById("tls-fingerprint");
+if (fingerprint) {
+  navapp.json("/api/status").then((st) => {
+    const fp = st.front_door && st.front_door.tls_fingerprint_sha256;
+    if (fp) { fingerprint.textContent = `certificate SHA-256: ${fp}`; fingerprint.hidden = false; }
+  }).catch(() => {});
+}
 const recordButton = document.getElementById("record");
 if (recordButton) navapp.recordButton(recordButton);
 document.addEventListener("keydown", navapp.onKey);

@@ -19,7 +19,12 @@ from navapp.lab.emg import EmgInlet, EmgSpec, PulseMeps
 from navapp.motor import DEFAULT_MEP, MepSettings
 from navapp.netaddr import is_loopback
 from navapp.server.service.app import NavApp
-from navapp.server.web.server import Server, new_token, self_signed_context
+from navapp.server.web.server import (
+    Server,
+    certificate_fingerprint,
+    new_token,
+    self_signed_context,
+)
 from navapp.streams import StreamHub
 from navapp.targeting import OnTargetThresholds, Target, stimulation_point
 
@@ -160,6 +165,12 @@ async def serve_forever(
     if folder is not None:
         print(f"navapp: session {folder}: {len(st.targets)} targets, {len(st.pulses)} pulses")
     print(f"navapp: open {server.url}", flush=True)
+    if server.policy.tls_fingerprint:
+        print(
+            "navapp: the certificate is self-signed; before accepting it on a tablet, check "
+            f"that its SHA-256 fingerprint is {server.policy.tls_fingerprint}",
+            flush=True,
+        )
     for line in streams.banner() if streams is not None else []:
         print(line, flush=True)
     for line in lab.banner() if lab is not None else []:
@@ -198,6 +209,7 @@ def make_server(
         port,
         token=token,
         tls=ctx,
+        tls_fingerprint=certificate_fingerprint(cert_dir) if tls else None,
         device_calibrations=device_calibrations,
         allow_hosts=allow_hosts,
         handheld=handheld,

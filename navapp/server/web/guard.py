@@ -68,6 +68,7 @@ class DoorPolicy:
     tls: bool = False
     token: str | None = None
     allowed_names: frozenset[str] = field(default_factory=frozenset)
+    tls_fingerprint: str | None = None  # SHA-256 of the self-signed certificate, if https
     refused: int = 0  # requests refused by the Host, Origin or token check
     recent: deque[dict] = field(default_factory=lambda: deque(maxlen=20))
 
@@ -82,6 +83,7 @@ class DoorPolicy:
         return {
             "token_required": self.token is not None,
             "allowed_names": sorted(self.allowed_names),
+            "tls_fingerprint_sha256": self.tls_fingerprint,
             "refused": self.refused,
             "recent_refusals": list(self.recent)[-5:],
         }

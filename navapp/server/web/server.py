@@ -12,6 +12,7 @@ handlers live by resource: ``pages``, ``targets``, ``session``, ``cameras``,
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import secrets
 import ssl
 import subprocess
@@ -161,6 +162,15 @@ def self_signed_context(cert_dir: Path, host: str) -> ssl.SSLContext:
     return ctx
 
 
+def certificate_fingerprint(cert_dir: Path) -> str:
+    """SHA-256 of the self-signed certificate (DER), as browsers show it ("AB:CD:..."): a
+    tablet's user compares it with the one the server prints and the front door shows
+    before trusting the certificate, so no other machine on the network can stand in."""
+    der = ssl.PEM_cert_to_DER_cert((cert_dir / "navapp-cert.pem").read_text())
+    digest = hashlib.sha256(der).hexdigest().upper()
+    return ":".join(digest[i : i + 2] for i in range(0, len(digest), 2))
+
+
 class Server:
     """The whole service: app stages, the viser scene and the front door, on one loop."""
 
@@ -172,6 +182,7 @@ class Server:
         *,
         token: str | None = None,
         tls: ssl.SSLContext | None = None,
+        tls_fingerprint: str | None = None,
         device_calibrations: dict[str, str] | None = None,
         allow_hosts: tuple[str, ...] = (),
         handheld: Any = None,
@@ -179,7 +190,7 @@ class Server:
         self.app = app
         self.handheld = handheld  # the demo's simulated handheld camera, or None
         names = frozenset(h.strip().lower().rstrip(".") for h in allow_hosts if h.strip())
-        self.policy = DoorPolicy(host, port, tls is not None, token, names)
+        self.policy = DoorPolicy(host, port, tls is not None, token, names, tls_fingerprint)
         self.device_calibrations = device_calibrations
         self.host = host
         self.port = port
