@@ -272,8 +272,11 @@ function render(sc, renderers, next) {
   $("stats").textContent = statsText();
 }
 
+// This page's id: a second device opened with the same name is told so, not merged.
+const PAGE_ID = Array.from(crypto.getRandomValues(new Uint8Array(9)), (b) => b.toString(16).padStart(2, "0")).join("");
+
 async function setUp(width, height) {
-  const body = {name: $("name").value.trim(), width, height, hfov_deg: Number($("hfov").value)};
+  const body = {name: $("name").value.trim(), width, height, hfov_deg: Number($("hfov").value), page: PAGE_ID};
   page.device = await navapp.json("/api/devices", {method: "POST", body: JSON.stringify(body)});
   navapp.say(`device ${page.device.name}: ${page.device.width}x${page.device.height}, intrinsics ${page.device.intrinsics}`);
 }
@@ -342,7 +345,17 @@ function run() {
   const loop = async () => {
     let wait = page.paused ? 100 : 0;
     if (!page.paused) {
-      try { await step(encoder); } catch (e) { navapp.say(`upload failed: ${e.message || e}`, true); wait = 500; }
+      try { await step(encoder); } catch (e) {
+        const why = `${e.message || e}`;
+        navapp.say(`upload failed: ${why}`, true);
+        // Another page holds this name: say it on the view, large, until it is solved.
+        if (/in use by another page/.test(why)) {
+          const box = $("warnings");
+          box.replaceChildren(Object.assign(document.createElement("div"), {className: "bad", textContent: why.replace(/^name: /, "")}));
+          box.dataset.warnings = "bad";
+        }
+        wait = 500;
+      }
     }
     setTimeout(loop, wait);
   };

@@ -37,6 +37,11 @@ DEFAULT_HFOV_DEG = 65.0
 MAX_SIDE_PX = 4096
 MAX_DEVICES = 8
 NAME_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
+PAGE_RE = re.compile(r"^[A-Za-z0-9_-]{1,40}$")
+# A device name that sent a frame this recently (s) belongs to the page that set it up: a
+# second tablet opened with the same name is refused rather than silently sharing it (its
+# frames would be tracked as one camera's, each resetting the other's size).
+DEVICE_HELD_S = 5.0
 
 
 class UploadError(UserError):
@@ -102,14 +107,35 @@ class BrowserCameras:
         }
         self.reserved = set(reserved)
         self.devices: dict[str, DeviceCamera] = {}
+        self.pages: dict[str, str] = {}  # the page that set each device up, when it said
         self.last_frame_s: dict[str, float] = {}
         self.frames: dict[str, int] = {}
         self.refused: dict[str, int] = {}
 
-    def register(self, name: str, width: int, height: int, hfov_deg: float | None = None):
-        """Set up (or re-set after a rotation) a device at the resolution its page reports."""
+    def register(
+        self,
+        name: str,
+        width: int,
+        height: int,
+        hfov_deg: float | None = None,
+        page: str | None = None,
+    ):
+        """Set up (or re-set after a rotation) a device at the resolution its page reports.
+        ``page``: the id of the page asking (one per page load); a name still in use by
+        another page (a frame within ``DEVICE_HELD_S``) is refused."""
         if not isinstance(name, str) or not NAME_RE.match(name):
             raise UploadError("name: 1-32 letters, digits, '-' or '_'")
+        if page is not None and (not isinstance(page, str) or not PAGE_RE.match(page)):
+            raise UploadError("page: 1-40 letters, digits, '-' or '_'")
+        owner = self.pages.get(name)
+        last = self.last_frame_s.get(name)
+        if page is not None and owner not in (None, page) and last is not None:
+            age = now_s() - last
+            if age < DEVICE_HELD_S:
+                raise UploadError(
+                    f"name: device {name!r} is in use by another page (its last frame "
+                    f"{age:.1f} s ago); give this device another name, or close that page"
+                )
         if name in self.reserved:
             raise UploadError(f"name: {name!r} is a fixed camera of the rig; choose another")
         for key, v in (("width", width), ("height", height)):
@@ -133,6 +159,8 @@ class BrowserCameras:
             model = CameraModel(name, width, height, K, np.zeros(5))
             dev = DeviceCamera(model, f"guess: hfov {float(hfov):.1f} deg")
         self.devices[name] = dev
+        if page is not None:
+            self.pages[name] = page
         return dev
 
     def device(self, name: str) -> DeviceCamera:

@@ -119,7 +119,11 @@ async def add_device(request: web.Request) -> web.Response:
     hub: DeviceHub = request.app[DEVICES_KEY]
     try:
         dev = hub.register(
-            data.get("name"), data.get("width"), data.get("height"), data.get("hfov_deg")
+            data.get("name"),
+            data.get("width"),
+            data.get("height"),
+            data.get("hfov_deg"),
+            data.get("page"),
         )
     except UploadError as e:
         raise AppError(str(e)) from None
