@@ -96,7 +96,11 @@ const navapp = {
     // The stimulator's trigger inputs: a lost one means pulses are not being logged.
     const triggers = (m.triggers || []).map((t) => `trigger ${t.source} ${t.where}: ${t.state === "connected" ? "ok" : `⚠ ${t.state}`}`);
     const triggerLost = (m.triggers || []).some((t) => t.state !== "connected");
-    navapp.sayParts([cams, bodies, ...triggers, navapp.rateText(m), `${m.frames_tracked} tracked · frame ${m.frame}`], lost || dropping || triggerLost);
+    // Browser devices (/camera): one that stopped sending is said, not silently dropped.
+    const devices = (m.devices || []).map((d) => d.state === "stopped"
+      ? `⚠ device ${d.name}: no frame for ${d.last_frame_age_s.toFixed(0)} s` : `device ${d.name}: ${d.state}`);
+    const deviceStopped = (m.devices || []).some((d) => d.state === "stopped");
+    navapp.sayParts([cams, bodies, ...triggers, ...devices, navapp.rateText(m), `${m.frames_tracked} tracked · frame ${m.frame}`], lost || dropping || triggerLost || deviceStopped);
   },
   async cameraPicker(select, onChange) {
     const st = await navapp.json("/api/status");

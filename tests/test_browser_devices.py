@@ -32,3 +32,16 @@ def test_a_name_in_use_by_another_page_is_refused_until_that_page_goes_quiet() -
 def test_a_page_id_must_be_a_short_token() -> None:
     with pytest.raises(UploadError, match=r"^page: "):
         BrowserCameras().register("tablet", 640, 360, page="../../etc")
+
+
+def test_a_device_that_stops_sending_is_said_to_have_stopped() -> None:
+    from navapp.cameras.browser import DEVICE_STOPPED_S
+
+    cams = BrowserCameras()
+    cams.register("tablet", 640, 360, page="pageA")
+    assert [d["state"] for d in cams.states()] == ["waiting"]
+    cams.accept("tablet", jpeg(640, 360))
+    assert [d["state"] for d in cams.states()] == ["sending"]
+    cams.last_frame_s["tablet"] -= DEVICE_STOPPED_S + 1
+    (d,) = cams.states()
+    assert d["state"] == "stopped" and d["last_frame_age_s"] > DEVICE_STOPPED_S

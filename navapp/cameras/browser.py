@@ -42,6 +42,9 @@ PAGE_RE = re.compile(r"^[A-Za-z0-9_-]{1,40}$")
 # second tablet opened with the same name is refused rather than silently sharing it (its
 # frames would be tracked as one camera's, each resetting the other's size).
 DEVICE_HELD_S = 5.0
+# A device whose last frame is older than this (s) has stopped sending (its page closed,
+# the tablet asleep, the network gone): the status line says so on every page.
+DEVICE_STOPPED_S = 3.0
 
 
 class UploadError(UserError):
@@ -190,6 +193,17 @@ class BrowserCameras:
         self.last_frame_s[name] = t
         self.frames[name] = self.frames.get(name, 0) + 1
         return CameraFrame(name, t, jpeg=bytes(data))
+
+    def states(self) -> list[dict]:
+        """Per device: ``sending``, ``stopped`` (no frame for ``DEVICE_STOPPED_S``) or
+        ``waiting`` (set up, no frame yet), with the age of its last frame."""
+        out = []
+        for name in self.devices:
+            last = self.last_frame_s.get(name)
+            age = None if last is None else now_s() - last
+            state = "waiting" if age is None else "sending" if age < DEVICE_STOPPED_S else "stopped"
+            out.append({"name": name, "state": state, "last_frame_age_s": age})
+        return out
 
     def status(self) -> dict[str, dict]:
         out = {}

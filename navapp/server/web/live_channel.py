@@ -34,6 +34,7 @@ def state_message(app: NavApp, st: NavState) -> dict:
         "frames_dropped": app.frames.dropped,  # captured, overwritten before tracking
         "tracking_hz": round(app.tracking_rate.hz(app.clock.now_s()), 2),
         "triggers": [] if app.lab is None else app.lab.status()["triggers"],
+        "devices": [] if app.devices is None else app.devices.cameras.states(),
         "sent_unix": app.clock.now_unix(),
     }
 
