@@ -251,15 +251,10 @@ class DeviceHub:
         # One thread for every device: each tracker's detector is only ever used by it.
         self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="navapp-device")
 
-    def register(
-        self,
-        name: str,
-        width: int,
-        height: int,
-        hfov_deg: float | None = None,
-        page: str | None = None,
-    ):
-        dev = self.cameras.register(name, width, height, hfov_deg, page)
+    def register(self, name: str, width: int, height: int, **options: Any):
+        """Set up a device (``options``: ``hfov_deg``, ``page``, as
+        ``BrowserCameras.register``) with its own tracker."""
+        dev = self.cameras.register(name, width, height, **options)
         if self._brain is None:  # decimated once (~0.1 s), shared by every device
             self._brain = BrainOverlay.from_anatomy(self.app.anatomy)
         self.trackers[name] = DeviceTracker(dev, self.app.rig, self._brain)

@@ -122,8 +122,8 @@ async def add_device(request: web.Request) -> web.Response:
             data.get("name"),
             data.get("width"),
             data.get("height"),
-            data.get("hfov_deg"),
-            data.get("page"),
+            hfov_deg=data.get("hfov_deg"),
+            page=data.get("page"),
         )
     except UploadError as e:
         raise AppError(str(e)) from None
