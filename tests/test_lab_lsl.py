@@ -234,7 +234,10 @@ def test_the_demos_streams_carry_what_it_tracked(tmp_path) -> None:
         for p, s, t_lsl in got:
             t = t_lsl - offset
             near = min(states, key=lambda k: abs(k - t))
-            if abs(near - t) > 1e-4:
+            # Each conversion reads the two clocks one after the other, so a thread switch
+            # between the reads moves a stamp by up to milliseconds on a loaded machine;
+            # frames are 33 ms apart, so 5 ms still tells them apart.
+            if abs(near - t) > 5e-3:
                 continue  # a state the test's own subscriber skipped
             st = states[near]
             matched += 1
