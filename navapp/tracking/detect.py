@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import atexit
 import threading
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -156,7 +156,7 @@ class TagDetector:
         ``expected``: a window around predicted tags (see ``Roi``)."""
         raise NotImplementedError
 
-    def detect(self, gray: np.ndarray, rois: list[Roi] | None = None) -> list[TagDetection]:
+    def detect(self, gray: np.ndarray, rois: Sequence[Roi] | None = None) -> list[TagDetection]:
         """Detect tags in the whole image, or only inside ``rois`` (merged, clipped)."""
         if gray.ndim != 2 or gray.dtype != np.uint8:
             raise ValueError(f"detector needs a 2-D uint8 image, got {gray.shape} {gray.dtype}")

@@ -203,8 +203,8 @@ class Tracker:
             if not self.use_roi or (lost and (recently_lost or name == turn)):
                 plan[name] = SearchPlan(None, tuple(coast))
             else:
-                rois = predict_rois(cam, self.rig, self.last) or None
-                plan[name] = SearchPlan(None if rois is None else tuple(rois), tuple(coast))
+                rois = tuple(predict_rois(cam, self.rig, self.last)) or None
+                plan[name] = SearchPlan(rois, tuple(coast))
         return plan
 
     def process_camera(
@@ -215,15 +215,14 @@ class Tracker:
         error: str | None,
     ) -> CameraResult:
         """Detect and estimate tag poses in one image; safe to run in a worker thread."""
-        rois = None if plan.rois is None else list(plan.rois)
         if image is None:
             return CameraResult(camera, (), (), "none", error)
         cam = self.cameras[camera]
         t0 = time.perf_counter()
-        dets = self.detector.detect(image, rois)
+        dets = self.detector.detect(image, plan.rois)
         if plan.coast:
             found = {d.tag_id for d in dets}
-            extra = self.detector.detect(image, list(plan.coast))
+            extra = self.detector.detect(image, plan.coast)
             dets = sorted(
                 [*dets, *(d for d in extra if d.tag_id not in found)], key=lambda d: d.tag_id
             )
@@ -241,7 +240,7 @@ class Tracker:
             camera,
             tuple(dets),
             tuple(views),
-            "full" if rois is None else "roi",
+            "full" if plan.rois is None else "roi",
             None,
             0.0,
             1000 * (t1 - t0),
