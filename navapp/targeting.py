@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 import unicodedata
 from dataclasses import asdict, dataclass, replace
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -50,6 +50,7 @@ MNI305_TO_MNI152_MM = np.array(
         [0.0, 0.0, 0.0, 1.0],
     ]
 )
+MNI152_TO_MNI305_MM = np.linalg.inv(MNI305_TO_MNI152_MM)
 _SCALP_PROBE_M = 1e-3  # scalp rays start 1 mm along the axis so a coil resting on it is safe
 _MIDLINE_BAND_M = 0.010
 
@@ -60,6 +61,18 @@ def _unit(v: np.ndarray) -> np.ndarray:
     if n < 1e-12:
         raise ValueError("zero-length direction")
     return v / n
+
+
+def _scalp_distance(scalp: Any, o: np.ndarray, d: np.ndarray, probe: float) -> float | None:
+    """Signed distance along the unit ``d`` from ``o`` to where the line crosses the scalp
+    (None if it misses), probed from ``o + probe * d``: the backward ray leaving the head
+    means the probe is inside the scalp, else the forward ray finds the crossing."""
+    q = o + probe * d
+    back = scalp.cast_one(q, -d)
+    if back is not None and float(scalp.face_normals[back[1]] @ d) < 0.0:
+        return probe - back[0]
+    fwd = scalp.cast_one(q, d)
+    return None if fwd is None else probe + fwd[0]
 
 
 def _opt_array(value: object) -> np.ndarray | None:
@@ -165,16 +178,7 @@ def stimulation_point(
     ctx = anatomy.cortex_index
     scalp = anatomy.scalp_index
 
-    eps = _SCALP_PROBE_M * lam
-    q = o_m + eps * d_m
-    back = scalp.cast_one(q, -d_m)
-    s_scalp_m: float | None = None
-    if back is not None and float(scalp.face_normals[back[1]] @ d_m) < 0.0:
-        s_scalp_m = eps - back[0]  # the backward ray leaves the head: the probe is inside
-    else:
-        fwd = scalp.cast_one(q, d_m)
-        if fwd is not None:
-            s_scalp_m = eps + fwd[0]
+    s_scalp_m = _scalp_distance(scalp, o_m, d_m, _SCALP_PROBE_M * lam)
 
     hit = ctx.cast_one(o_m, d_m)
     if hit is not None:
@@ -478,7 +482,7 @@ def target_from_coordinates(
                 f"{anatomy.name}: MNI coordinates need the template (no MNI transform known)"
             )
         if frame == "mni152":
-            p = transform_points(np.linalg.inv(MNI305_TO_MNI152_MM), p * 1e3) * 1e-3
+            p = transform_points(MNI152_TO_MNI305_MM, p * 1e3) * 1e-3
     elif frame != "mri":
         raise ValueError(f"frame: expected mri, head, mni305 or mni152, got {frame!r}")
     return target_from_cortex_point(
@@ -514,17 +518,10 @@ def target_from_axis(
     h = np.asarray(handle_mri, dtype=float) - np.dot(handle_mri, z) * z
     if np.linalg.norm(h) < 1e-6:
         raise AnatomyError("the handle is parallel to the coil axis")
-    scalp = anatomy.scalp_index
-    q = o - _SCALP_PROBE_M * z  # 1 mm back, so an origin on the scalp is found either way
-    back = scalp.cast_one(q, -z)
-    if back is not None and float(scalp.face_normals[back[1]] @ z) < 0.0:
-        s = -back[0]  # the backward ray leaves the head: the probe is inside the scalp
-    else:
-        fwd = scalp.cast_one(q, z)
-        if fwd is None:
-            raise AnatomyError("its axis misses the scalp (wrong space or units?)")
-        s = fwd[0]
-    s -= _SCALP_PROBE_M  # along the axis from the origin
+    # probed 1 mm back, so an origin on the scalp is found either way
+    s = _scalp_distance(anatomy.scalp_index, o, z, -_SCALP_PROBE_M)
+    if s is None:
+        raise AnatomyError("its axis misses the scalp (wrong space or units?)")
     if abs(s) > MAX_LINE_TO_SCALP_M:
         raise AnatomyError(
             f"{abs(s) * 1e3:.0f} mm from the scalp along its axis, at most "
@@ -535,7 +532,7 @@ def target_from_axis(
     if hit is None:
         raise AnatomyError("its axis misses the cortex")
     t, face, bary = hit
-    normal = anatomy.cortex_index.smooth_normals(np.array([face]), bary[None, :])[0]
+    normal = anatomy.cortex_index.normal_at(face, bary)
     return Target(name, entry + t * z, entry, z, _unit(h), _unit(normal), source)
 
 

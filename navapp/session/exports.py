@@ -42,9 +42,8 @@ def _xyz(prefix: str, v: np.ndarray | None, scale: float = 1e3, unit: str = "mm"
 def matrix_cells(prefix: str, T_m: np.ndarray | None) -> dict:
     """The 16 cells ``prefix_RC`` of a pose (row R, column C): the translation in mm to
     0.1 um, the rotation to 1e-7."""
-    names = [f"{prefix}_{r}{c}" for r in range(4) for c in range(4)]
     if T_m is None:
-        return dict.fromkeys(names)
+        return dict.fromkeys(_matrix_columns(prefix))
     M = np.asarray(T_m, float)
     return {
         f"{prefix}_{r}{c}": round(float(M[r, c]) * 1e3, 4) if c == 3 and r < 3

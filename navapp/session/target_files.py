@@ -32,7 +32,7 @@ from navapp.session.targets_import import (
     number_cell,
     read_targets_csv,
 )
-from navapp.targeting import MNI305_TO_MNI152_MM, Target, text_problem
+from navapp.targeting import MNI152_TO_MNI305_MM, Target, text_problem
 
 FORMATS = ("navapp", "mni", "brainsight", "localite")
 MNI_COLUMNS = ("name", "x", "y", "z")
@@ -119,12 +119,12 @@ def _need_template(mri_space: str, where: str) -> None:
 
 
 def _mni305_from_mni152_mm(p_mm: np.ndarray) -> np.ndarray:
-    return transform_points(np.linalg.inv(MNI305_TO_MNI152_MM), p_mm)
+    return transform_points(MNI152_TO_MNI305_MM, p_mm)
 
 
 def _mni152_to_mri(p: PoseTarget) -> PoseTarget:
     """A pose in MNI152 as one in the template's MRI frame (MNI305)."""
-    L = np.linalg.inv(MNI305_TO_MNI152_MM)[:3, :3]
+    L = MNI152_TO_MNI305_MM[:3, :3]
     origin = _mni305_from_mni152_mm(p.origin * 1e3) * 1e-3
     axis = L @ p.axis
     return PoseTarget(p.name, origin, axis / np.linalg.norm(axis), L @ p.handle, p.where)
