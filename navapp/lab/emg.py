@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from navapp.clock import SESSION_CLOCK, SessionClock
+from navapp.lab.lsl_in import lsl_to_session_s
 from navapp.motor import DEFAULT_MEP, MepSettings, measure_mep
 
 # The unit a channel's metadata names -> microvolts per unit; no unit: microvolts.
@@ -149,10 +150,8 @@ class EmgInlet:
                 x, ts = inlet.pull_chunk(timeout=0.1, max_samples=4096)
                 if not len(ts):
                     continue
-                # LSL local clock -> session clock (both monotonic: one offset)
-                offset = pylsl.local_clock() - self.clock.now_s()
                 data = np.asarray(x, float).reshape(len(ts), -1)
-                t = np.asarray(ts, float) - offset
+                t = lsl_to_session_s(np.asarray(ts, float), self.clock)
                 self.add(data[:, self.spec.channel] * self.scale_uv, t)
                 if self.rate_hz is None and self._t.size > 10:
                     self.rate_hz = float(1.0 / np.median(np.diff(self._t[-200:])))

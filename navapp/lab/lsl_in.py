@@ -10,14 +10,17 @@ type; when it goes away the status says so and it is looked for again.
 
 from __future__ import annotations
 
+from typing import Any
+
 from navapp.clock import SESSION_CLOCK, SessionClock
 from navapp.lab.triggers import PulseCallback, TriggerError, TriggerInput
 
 RESOLVE_S = 1.0  # one look for the stream; the input's retry loop looks again
 
 
-def lsl_to_session_s(lsl_time_s: float, clock: SessionClock) -> float:
-    """Session seconds of a time on this machine's LSL clock (``pylsl.local_clock``)."""
+def lsl_to_session_s(lsl_time_s: Any, clock: SessionClock) -> Any:
+    """Session seconds of a time (a float, or an array of a chunk's stamps) on this
+    machine's LSL clock (``pylsl.local_clock``)."""
     import pylsl
 
     return lsl_time_s + (clock.now_s() - pylsl.local_clock())
