@@ -95,6 +95,9 @@ class DeviceScene {
       this.axis = new THREE.Line(geom, new THREE.LineBasicMaterial({color: rgb([255, 220, 0])}));
       this.coil.add(this.axis);
     }
+    // The state is fetched every second: free the old spheres' buffers, or the GPU memory
+    // of a tablet left on for a session grows without end.
+    for (const m of this.targets.children) { m.geometry.dispose(); m.material.dispose(); }
     this.targets.clear();
     this.targetList = st.targets;
     for (const t of st.targets) {
