@@ -395,11 +395,14 @@ class SimScene:
         if self.clocks.synchronized:
             fs = self._frame_scene(frame, self.state(frame).timestamp_s)
             return {c.name: fs for c in self._cameras}
-        out = {}
-        for i, c in enumerate(self._cameras):
-            t_row0 = self.clocks.camera_time_s(frame, i)
-            out[c.name] = self._frame_scene(frame, t_row0, c.row_time_s, c.height)
-        return out
+        return {c.name: self._camera_scene(frame, i) for i, c in enumerate(self._cameras)}
+
+    def _camera_scene(self, frame: int, i: int) -> FrameScene:
+        """What camera ``i`` sees of ``frame``, at its own time and with its row time."""
+        c = self._cameras[i]
+        if self.clocks.synchronized:
+            return self._frame_scene(frame, self.state(frame).timestamp_s)
+        return self._frame_scene(frame, self.clocks.camera_time_s(frame, i), c.row_time_s, c.height)
 
     def _frame_scene(
         self, frame: int, t_row0_s: float, row_time_s: float = 0.0, rows: int = 0
@@ -480,7 +483,7 @@ class SimScene:
         r = next((r for r in self.renderers if r.cam.name == name), None)
         if r is None:
             raise KeyError(f"no camera {name!r} in the scene")
-        fs = self._frame_scenes(frame)[name]
+        fs = self._camera_scene(frame, r.index)
         lay = self.events.active(frame, r.index)
         return self._render_camera(r, fs, lay, self.noise_seed(frame, r.index))[1]
 
