@@ -25,6 +25,7 @@ import numpy as np
 from navapp.clock import SESSION_CLOCK, SessionClock
 from navapp.lab.lsl_in import lsl_to_session_s
 from navapp.motor import DEFAULT_MEP, MepSettings, measure_mep
+from navapp.targeting import StimulationEvent
 
 # The unit a channel's metadata names -> microvolts per unit; no unit: microvolts.
 UNIT_UV = {"uv": 1.0, "µv": 1.0, "microvolts": 1.0, "mv": 1e3, "millivolts": 1e3, "v": 1e6,
@@ -178,18 +179,12 @@ class PulseMeps:
         self.settings = settings
         self.measured = 0
         self.pending: set[asyncio.Task] = set()
-        self._seen = len(app.pulses)  # pulses restored from the journal are not measured
-        app.listeners.append(self._on_change)
+        app.pulse_listeners.append(self._on_pulse)  # restored pulses are not measured
 
-    def _on_change(self, what: str) -> None:
-        if what != "pulse":
-            return
-        loop = asyncio.get_running_loop()
-        for index in range(self._seen, len(self.app.pulses)):
-            task = loop.create_task(self._measure(index, self.app.pulses[index].time_s))
-            self.pending.add(task)
-            task.add_done_callback(self._done)
-        self._seen = len(self.app.pulses)
+    def _on_pulse(self, index: int, ev: StimulationEvent) -> None:
+        task = asyncio.get_running_loop().create_task(self._measure(index, ev.time_s))
+        self.pending.add(task)
+        task.add_done_callback(self._done)
 
     def _done(self, task: asyncio.Task) -> None:
         self.pending.discard(task)

@@ -30,8 +30,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from navapp.geometry import quat_wxyz_from_R
+from navapp.geometry import quat_wxyz_from_R, transform_points
 from navapp.lab.lsl_in import session_to_lsl_s
+from navapp.motormap import point_mri
 
 if TYPE_CHECKING:
     from navapp.pipeline import NavState
@@ -84,15 +85,15 @@ def pose_sample(st: NavState) -> list[float]:
     return pose_mm_wxyz(st.T_world_head) + pose_mm_wxyz(st.T_head_coil)
 
 
-def stimulation_sample(st: NavState) -> list[float]:
-    """The ``navapp-stimulation`` sample of a frame (``STIM_CHANNELS``)."""
+def stimulation_sample(st: NavState, T_mri_head: np.ndarray) -> list[float]:
+    """The ``navapp-stimulation`` sample of a frame (``STIM_CHANNELS``); ``T_mri_head`` is
+    ``inv(st.T_head_mri)`` (``Anatomy.mri_from_head``: cached, not inverted per frame)."""
     nan3 = [math.nan] * 3
     head = mri = nan3
     if st.stim is not None:
         p = np.asarray(st.stim.point_head, float)
-        A = np.linalg.inv(st.T_head_mri)  # may scale: a full inverse, not the rigid one
         head = list(1000.0 * p)
-        mri = list(1000.0 * (A[:3, :3] @ p + A[:3, 3]))
+        mri = list(1000.0 * transform_points(T_mri_head, p))
     e = st.errors
     errors = [math.nan] * 4 if e is None else [e.distance_mm, e.tilt_deg, e.handle_deg, e.gap_mm]
     sigma = math.nan if st.uncertainty is None else st.uncertainty.sigma_mm
@@ -106,10 +107,7 @@ def pulse_marker(ev: StimulationEvent, seq: int) -> str:
     def mm(p: np.ndarray | None) -> list[float] | None:
         return None if p is None else [round(1000.0 * float(v), 3) for v in p]
 
-    mri = None
-    if ev.stim is not None and ev.T_head_mri is not None:
-        A = np.linalg.inv(ev.T_head_mri)
-        mri = A[:3, :3] @ ev.stim.point_head + A[:3, 3]
+    mri = None if ev.T_head_mri is None else point_mri(ev)
     return json.dumps(
         {
             "seq": seq,
@@ -217,11 +215,10 @@ class LslOutlets:
         self.pulses = Outlet(
             PULSES, lambda: stream_info(PULSES, "Markers", None, "string", session), report
         )
-        self._sent_pulses = len(app.pulses)  # a restored session's pulses are not news
         self._task: asyncio.Task | None = None
 
     def start(self) -> None:
-        self.app.listeners.append(self._on_change)
+        self.app.pulse_listeners.append(self._on_pulse)  # restored pulses are not news
         self._task = self.app.spawn(self._run(), "lsl-out")
 
     async def _run(self) -> None:
@@ -235,23 +232,20 @@ class LslOutlets:
     def push_state(self, st: NavState) -> None:
         t = session_to_lsl_s(st.timestamp_s, self.app.clock)
         self.poses.push(pose_sample(st), t)
-        self.stimulation.push(stimulation_sample(st), t)
+        self.stimulation.push(
+            stimulation_sample(st, self.app.anatomy.mri_from_head(st.T_head_mri)), t
+        )
 
-    def _on_change(self, what: str) -> None:
-        if what != "pulse":
-            return
-        while self._sent_pulses < len(self.app.pulses):
-            ev = self.app.pulses[self._sent_pulses]
-            self._sent_pulses += 1
-            t = session_to_lsl_s(ev.time_s, self.app.clock)
-            self.pulses.push([pulse_marker(ev, self._sent_pulses)], t)
+    def _on_pulse(self, index: int, ev: StimulationEvent) -> None:
+        t = session_to_lsl_s(ev.time_s, self.app.clock)
+        self.pulses.push([pulse_marker(ev, index + 1)], t)
 
     def status(self) -> dict:
         return {o.name: o.status() for o in (self.poses, self.stimulation, self.pulses)}
 
     def close(self) -> None:
-        if self._on_change in self.app.listeners:
-            self.app.listeners.remove(self._on_change)
+        if self._on_pulse in self.app.pulse_listeners:
+            self.app.pulse_listeners.remove(self._on_pulse)
         if self._task is not None:
             self._task.cancel()
         for o in (self.poses, self.stimulation, self.pulses):

@@ -161,6 +161,9 @@ class NavApp:
         self.latency = LatencyLog()
         # "targets", "registration", "pulse", "mep", "intensity", ...
         self.listeners: list[Callable[[str], None]] = []
+        # Told of each pulse as it is logged, with its index in ``pulses`` (a restored
+        # session's pulses are not news): the EMG measurement and the LSL marker outlet.
+        self.pulse_listeners: list[Callable[[int, StimulationEvent], None]] = []
         self.loop: asyncio.AbstractEventLoop | None = None
         self.frames_tracked = 0
         self.tracking_rate = TrackingRate()
@@ -611,6 +614,11 @@ class NavApp:
             raise AppError(str(e)) from None
         self.session.pulse(ev)
         self.pulses.append(ev)
+        for cb in list(self.pulse_listeners):
+            try:
+                cb(len(self.pulses) - 1, ev)
+            except Exception as e:
+                self.errors.append(f"pulse listener: {e!r}")
         self._changed("pulse")
         return ev
 
