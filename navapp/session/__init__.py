@@ -26,7 +26,6 @@ from navapp.session.exports import (
     pulses_json,
     targets_csv,
     targets_json,
-    write_exports,
 )
 from navapp.session.journal import Session, open_session
 from navapp.session.records import (
@@ -80,6 +79,5 @@ __all__ = [
     "read_targets_csv",
     "targets_csv",
     "targets_json",
-    "write_exports",
     "write_session_exports",
 ]

@@ -14,7 +14,6 @@ from pathlib import Path
 
 from navapp.session import bids, brainsight, localite
 from navapp.session.exports import (
-    navapp_files,
     pulses_csv,
     pulses_json,
     targets_csv,
@@ -23,39 +22,6 @@ from navapp.session.exports import (
 )
 from navapp.session.spaces import TEMPLATE_SPACE
 from navapp.session.state import SessionState
-
-FORMATS = ("navapp", "brainsight", "localite", "bids")
-
-
-def export_files(state: SessionState, fmt: str, mri_space: str = TEMPLATE_SPACE) -> dict[str, str]:
-    """The files of one format, name -> text."""
-    if fmt == "navapp":
-        return navapp_files(state, mri_space)
-    if fmt == "brainsight":
-        return {"brainsight.txt": brainsight.brainsight_text(state, mri_space)}
-    if fmt == "localite":
-        im, tm = localite.file_names(state)
-        return {
-            im: localite.instrument_markers_xml(state, mri_space),
-            tm: localite.trigger_markers_xml(state, mri_space),
-        }
-    if fmt == "bids":
-        return {
-            "events.tsv": bids.events_tsv(state),
-            "events.json": json.dumps(bids.events_json(mri_space), indent=1),
-        }
-    raise ValueError(f"format: expected one of {', '.join(FORMATS)}, got {fmt!r}")
-
-
-def write_session_exports(
-    state: SessionState, folder: Path, formats: tuple[str, ...], mri_space: str = TEMPLATE_SPACE
-) -> list[Path]:
-    """The files of each format, written atomically into ``folder``."""
-    files: dict[str, str] = {}
-    for fmt in formats:
-        files |= export_files(state, fmt, mri_space)
-    return write_files(files, folder)
-
 
 Build = Callable[[SessionState, str], tuple[str, str]]  # (state, mri_space) -> (name, text)
 
@@ -68,17 +34,53 @@ def _localite(which: int, text: Callable[[SessionState, str], str]) -> Build:
     return lambda st, space: (localite.file_names(st)[which], text(st, space))
 
 
-# /api/session/<name> -> (download name, text) of a state and its MRI space.
-WEB_FILES: dict[str, Build] = {
-    "targets.csv": _fixed("targets.csv", lambda st, sp: targets_csv(st.targets, st.active_id, sp)),
-    "targets.json": _fixed(
-        "targets.json", lambda st, sp: json.dumps(targets_json(st.targets, st.active_id, sp))
+def _json(obj: object) -> str:
+    return json.dumps(obj, indent=1)
+
+
+# Each format's files: its name under /api/session/ and how it is built (the file's own
+# name and text, from a state and its MRI space).
+FORMAT_FILES: dict[str, tuple[tuple[str, Build], ...]] = {
+    "navapp": (
+        (
+            "targets.csv",
+            _fixed("targets.csv", lambda st, sp: targets_csv(st.targets, st.active_id, sp)),
+        ),
+        (
+            "targets.json",
+            _fixed(
+                "targets.json", lambda st, sp: _json(targets_json(st.targets, st.active_id, sp))
+            ),
+        ),
+        ("pulses.csv", _fixed("pulses.csv", pulses_csv)),
+        ("pulses.json", _fixed("pulses.json", lambda st, sp: _json(pulses_json(st, sp)))),
     ),
-    "pulses.csv": _fixed("pulses.csv", pulses_csv),
-    "pulses.json": _fixed("pulses.json", lambda st, sp: json.dumps(pulses_json(st, sp))),
-    "brainsight.txt": _fixed("brainsight.txt", brainsight.brainsight_text),
-    "localite-instrument-markers.xml": _localite(0, localite.instrument_markers_xml),
-    "localite-trigger-markers.xml": _localite(1, localite.trigger_markers_xml),
-    "events.tsv": _fixed("events.tsv", lambda st, sp: bids.events_tsv(st)),
-    "events.json": _fixed("events.json", lambda st, sp: json.dumps(bids.events_json(sp), indent=1)),
+    "brainsight": (("brainsight.txt", _fixed("brainsight.txt", brainsight.brainsight_text)),),
+    "localite": (
+        ("localite-instrument-markers.xml", _localite(0, localite.instrument_markers_xml)),
+        ("localite-trigger-markers.xml", _localite(1, localite.trigger_markers_xml)),
+    ),
+    "bids": (
+        ("events.tsv", _fixed("events.tsv", lambda st, sp: bids.events_tsv(st))),
+        ("events.json", _fixed("events.json", lambda st, sp: _json(bids.events_json(sp)))),
+    ),
 }
+FORMATS = tuple(FORMAT_FILES)
+WEB_FILES: dict[str, Build] = {web: b for files in FORMAT_FILES.values() for web, b in files}
+
+
+def export_files(state: SessionState, fmt: str, mri_space: str = TEMPLATE_SPACE) -> dict[str, str]:
+    """The files of one format, name -> text."""
+    if fmt not in FORMAT_FILES:
+        raise ValueError(f"format: expected one of {', '.join(FORMATS)}, got {fmt!r}")
+    return dict(build(state, mri_space) for _, build in FORMAT_FILES[fmt])
+
+
+def write_session_exports(
+    state: SessionState, folder: Path, formats: tuple[str, ...], mri_space: str = TEMPLATE_SPACE
+) -> list[Path]:
+    """The files of each format, written atomically into ``folder``."""
+    files: dict[str, str] = {}
+    for fmt in formats:
+        files |= export_files(state, fmt, mri_space)
+    return write_files(files, folder)

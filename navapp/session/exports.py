@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 from pathlib import Path
 from typing import Any
 
@@ -223,18 +222,6 @@ def pulses_json(state: SessionState, mri_space: str = TEMPLATE_SPACE) -> dict:
     return _document("pulses", "head", mri_space, rows)
 
 
-def navapp_files(state: SessionState, mri_space: str = TEMPLATE_SPACE) -> dict[str, str]:
-    """navapp's own four export files, name -> text."""
-    return {
-        "targets.csv": targets_csv(state.targets, state.active_id, mri_space),
-        "targets.json": json.dumps(
-            targets_json(state.targets, state.active_id, mri_space), indent=1
-        ),
-        "pulses.csv": pulses_csv(state, mri_space),
-        "pulses.json": json.dumps(pulses_json(state, mri_space), indent=1),
-    }
-
-
 def write_files(files: dict[str, str], folder: Path) -> list[Path]:
     """Export files, each written atomically (a reader never sees half a file)."""
     try:
@@ -242,11 +229,6 @@ def write_files(files: dict[str, str], folder: Path) -> list[Path]:
         return [atomicio.write_text(folder / name, text) for name, text in files.items()]
     except OSError as e:
         raise SessionError(f"{e.filename}: cannot write ({e.strerror})") from None
-
-
-def write_exports(state: SessionState, folder: Path, mri_space: str = TEMPLATE_SPACE) -> list[Path]:
-    """navapp's four export files (``export_formats.write_session_exports``: the others)."""
-    return write_files(navapp_files(state, mri_space), folder)
 
 
 TARGET_COLUMNS = [

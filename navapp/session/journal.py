@@ -30,7 +30,7 @@ import numpy as np
 
 from navapp import atomicio
 from navapp.motor import MepResult
-from navapp.session.exports import write_exports
+from navapp.session.export_formats import write_session_exports
 from navapp.session.records import (
     FORMAT,
     JOURNAL,
@@ -360,7 +360,7 @@ class Session:
         folder = Path(out) if out is not None else self.folder
         if folder is None:
             raise SessionError("no folder to export into")
-        return write_exports(self.state, folder)
+        return write_session_exports(self.state, folder, ("navapp",))
 
 
 def open_session(folder: str | Path) -> SessionState:
