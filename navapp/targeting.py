@@ -923,6 +923,7 @@ def stimulation_uncertainty(
 
 # What fires a pulse: a key or button, a serial trigger box, an LSL marker, the simulator.
 PULSE_SOURCES = ("manual", "serial", "lsl", "sim")
+MAX_PULSE_LABEL_CHARS = 200  # a pulse label typed or sent by a device
 
 
 @dataclass(frozen=True, eq=False)

@@ -17,11 +17,11 @@ from dataclasses import dataclass
 
 from navapp.clock import SESSION_CLOCK, SessionClock
 from navapp.errors import UserError
+from navapp.targeting import MAX_PULSE_LABEL_CHARS
 
 # Called from the input's thread: (session time of the pulse in s, source, label).
 PulseCallback = Callable[[float, str, str], None]
 RETRY_S = 1.0  # a lost device is looked for again this often
-MAX_LABEL_CHARS = 200  # navapp.server.service.app.MAX_PULSE_LABEL_CHARS
 
 
 class TriggerError(UserError):
@@ -50,8 +50,8 @@ def parse_trigger_byte(text: str) -> int | str | None:
 
 
 def printable(text: str) -> str:
-    """A device's text as a pulse label: printable characters only, at most 200."""
-    return "".join(c for c in text if c.isprintable())[:MAX_LABEL_CHARS].strip()
+    """A device's text as a pulse label: printable characters only, as long as a label may be."""
+    return "".join(c for c in text if c.isprintable())[:MAX_PULSE_LABEL_CHARS].strip()
 
 
 class TriggerInput(ABC):

@@ -1,8 +1,8 @@
 """What every export reads off a logged pulse: its MRI-space coil pose, its time, and the
 fields newer pulses carry (what fired it, the device's time, the MEP, the intensity).
 
-Those fields are read with ``getattr`` (and a dict or an object alike for the MEP), so a
-journal written before they existed exports with empty cells, not an error.
+A journal written before those fields existed decodes with their defaults (None,
+``manual``), so it exports with empty cells, not an error.
 """
 
 from __future__ import annotations
@@ -32,27 +32,17 @@ def pulse_unix(p: PulseRecord) -> float:
     return p.wall_s if t is None else float(t)
 
 
-def _part(obj: Any, key: str) -> Any:
-    if obj is None:
-        return None
-    return obj.get(key) if isinstance(obj, dict) else getattr(obj, key, None)
-
-
 def pulse_extras(ev: StimulationEvent) -> dict[str, Any]:
     """``pulse_source`` (what fired it), ``trigger_time_s``, ``intensity_pct_mso`` and the
     ``mep_*`` values of a pulse; None where the pulse has none."""
-    mep = getattr(ev, "mep", None)
-    intensity = getattr(ev, "intensity_pct_mso", None)
-    if intensity is None:
-        intensity = _part(mep, "intensity_pct_mso")
+    mep = ev.mep
     out: dict[str, Any] = {
-        "pulse_source": getattr(ev, "source", None),
-        "trigger_time_s": getattr(ev, "trigger_time_s", None),
-        "intensity_pct_mso": intensity,
+        "pulse_source": ev.source,
+        "trigger_time_s": ev.trigger_time_s,
+        "intensity_pct_mso": ev.intensity_pct_mso,
     }
     for k in MEP_FIELDS:
-        out[f"mep_{k}"] = _part(mep, k)
+        out[f"mep_{k}"] = None if mep is None else getattr(mep, k)
     if mep is not None:  # ``MepResult.rejected`` is the reason (None: accepted): a flag here
-        why = out["mep_rejected"]
-        out["mep_rejected"] = why is not None and why is not False
+        out["mep_rejected"] = mep.rejected is not None
     return out

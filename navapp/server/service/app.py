@@ -56,6 +56,7 @@ from navapp.session import (
 from navapp.targeting import (
     FAR_M,
     MAX_NAME_CHARS,
+    MAX_PULSE_LABEL_CHARS,
     MAX_TARGET_OFFSET_MM,
     OnTargetThresholds,
     StimulationEvent,
@@ -71,7 +72,6 @@ from navapp.targeting import (
 )
 
 MAX_LABEL_CHARS = 16  # EEG positions: "C3", "FCC3h"
-MAX_PULSE_LABEL_CHARS = 200
 MAX_IMPORT_TARGETS = 500
 MAX_NUDGE_MM = 20.0  # a pending target is adjusted in small steps; farther: click again
 # A device's trigger waits this long (s) for the frame after it to be tracked, so its pose
