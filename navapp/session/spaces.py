@@ -24,7 +24,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from navapp.geometry import make_T
+from navapp.geometry import make_T, transform_points
+from navapp.targeting import coil_pose
 
 # R_vendor = R_navapp @ C (columns: the vendor's coil axes in navapp's coil frame).
 C_BRAINSIGHT = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
@@ -55,14 +56,9 @@ def rigid_mri_pose(T_head_coil: np.ndarray, T_head_mri: np.ndarray | None) -> np
     T = np.asarray(T_head_coil, float)
     if T_head_mri is None:
         return T.copy()
-    A_inv = np.linalg.inv(np.asarray(T_head_mri, float))
-    L = A_inv[:3, :3]
-    z = L @ T[:3, 2]
-    z /= np.linalg.norm(z)
-    x = L @ T[:3, 0]
-    x -= (x @ z) * z
-    x /= np.linalg.norm(x)
-    return make_T(np.column_stack([x, np.cross(z, x), z]), A_inv[:3, :3] @ T[:3, 3] + A_inv[:3, 3])
+    T_mri_head = np.linalg.inv(np.asarray(T_head_mri, float))  # may scale
+    L = T_mri_head[:3, :3]
+    return coil_pose(transform_points(T_mri_head, T[:3, 3]), L @ T[:3, 2], L @ T[:3, 0])
 
 
 def to_vendor_mm(T_mri_coil: np.ndarray, C: np.ndarray) -> np.ndarray:
