@@ -55,6 +55,9 @@ const navapp = {
     return 1000 * (msg.sent_unix - msg.time_unix) + (performance.now() - arrivedMs);
   },
   FRESH_MS: 200,
+  // A state is stale past FRESH_MS; the status line says "stopped" only after this long
+  // without any update (under load a few late frames are "tracking late", not a stop).
+  STOPPED_MS: 1000,
   fmt(v, digits = 1, signed = false) {
     if (v === null || v === undefined) return "—";
     const t = v.toFixed(digits);
@@ -83,9 +86,11 @@ const navapp = {
     if (!l) return;
     const light = document.getElementById("light");
     if (navapp.ageMs(l.msg, l.arrivedMs) > navapp.FRESH_MS) {
-      const quiet = performance.now() - l.arrivedMs > navapp.FRESH_MS;
-      if (light) { light.className = "light stale"; light.textContent = quiet ? "no update from navapp" : "tracking late"; }
-      navapp.say("no update from navapp: connection or tracking stopped", true);
+      const quietMs = performance.now() - l.arrivedMs;
+      const stopped = quietMs > navapp.STOPPED_MS;
+      if (light) { light.className = "light stale"; light.textContent = stopped ? "no update from navapp" : "tracking late"; }
+      navapp.say(stopped ? `no update from navapp for ${(quietMs / 1000).toFixed(0)} s: connection or tracking stopped`
+                         : "tracking late: the newest state is over 0.2 s old", true);
       return;
     }
     const cams = Object.entries(l.msg.cameras).map(([k, c]) => `${k}: ${c}`).join(" · ");
