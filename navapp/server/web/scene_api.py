@@ -10,19 +10,21 @@ from aiohttp import web
 from navapp.server.scene.device_scene import scene_glb, scene_state
 from navapp.server.web.request import APP_KEY
 
-GLB_KEY = web.AppKey("scene_glb", dict)  # id(anatomy) -> the GLB being made or made
+# "made": (the anatomy, the future of its GLB). The anatomy itself is held, not its id():
+# an id can be reused once a replaced anatomy is freed, and would serve the old meshes.
+GLB_KEY = web.AppKey("scene_glb", dict)
 
 
 async def head_glb(request: web.Request) -> web.Response:
     """The cortex, scalp and coil meshes (about 1 MB); a page loads them once."""
     app = request.app[APP_KEY]
     cache = request.app[GLB_KEY]
-    key = id(app.anatomy)
-    if key not in cache:  # concurrent first requests share one export
+    anatomy = app.anatomy
+    made = cache.get("made")
+    if made is None or made[0] is not anatomy:  # concurrent first requests share one export
         loop = asyncio.get_running_loop()
-        cache.clear()
-        cache[key] = loop.run_in_executor(app.request_pool, scene_glb, app.anatomy)
-    data = await asyncio.shield(cache[key])
+        made = cache["made"] = (anatomy, loop.run_in_executor(app.request_pool, scene_glb, anatomy))
+    data = await asyncio.shield(made[1])
     return web.Response(body=data, content_type="model/gltf-binary")
 
 
