@@ -133,17 +133,17 @@ class LiveRecorder:
         if self._t0 is None:
             self._t0 = fs.timestamp_s
         images: dict = {}
-        times: dict[str, float] = {}
+        captured = fs.capture_times()
         for cam in self.cameras:
             f = fs.frames.get(cam)
             if f is None or not f.ok:
                 self.missing += 1
                 continue
-            times[cam] = f.timestamp_s - self._t0
             if f.jpeg is not None:
                 images[cam] = f.jpeg
             else:
                 images[cam] = self.writer.encode(f.image_bgr)
+        times = {cam: captured[cam] - self._t0 for cam in images}
         t_s = self.writer.write_frame(self.written, fs.timestamp_s - self._t0, images, times)
         _remember(self._numbers, fs.index, (self.written, t_s))
         self.written += 1
