@@ -172,6 +172,12 @@ class BoardSpec:
         return out
 
 
+# The board navapp's calibration steps start with (the 3D view's calibration panel, the
+# device page): an A4 sheet of ``navapp print-board --board chessboard --cols 9 --rows 6
+# --square-mm 25`` (OpenCV's sample board, 250 x 175 mm).
+DEFAULT_BOARD = BoardSpec("chessboard", 9, 6, 0.025)
+
+
 def board_pages(spec: BoardSpec, *, page: str = "a4", margin_m: float = 0.008) -> list[Page]:
     """One page with the board centred, its description and a scale bar above it.
 

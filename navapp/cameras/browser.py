@@ -2,6 +2,11 @@
 
 Each device is one more camera, named by its page, with its own intrinsics:
 
+- a calibration made on the device page and remembered in the session for that name
+  (``remember``): at the resolution it was made for, or scaled to another resolution of
+  the same aspect ratio (a browser delivers a smaller mode of one sensor crop as the same
+  field of view, downscaled); at a resolution of another shape (the device turned to
+  portrait) the device is uncalibrated, and its intrinsics say at which sizes it is not;
 - a calibration file given for that name (``navapp calibrate intrinsics --out``), at the
   resolution it was made for (other resolutions are refused: a camera mode crops
   differently, so K does not simply scale);
@@ -61,12 +66,24 @@ def guessed_intrinsics(width: int, height: int, hfov_deg: float = DEFAULT_HFOV_D
     return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
 
 
+def scaled_intrinsics(cal: CameraIntrinsics, width: int, height: int) -> CameraIntrinsics:
+    """``cal`` for the same field of view at ``width`` x ``height`` (same aspect ratio):
+    focal lengths scale, and the principal point with the pixel-centre convention
+    (pixel (0, 0) covers [-0.5, 0.5]^2); the lens terms are in normalised coordinates."""
+    s = width / cal.width
+    K = cal.K.copy()
+    K[0, 0], K[1, 1] = s * K[0, 0], s * K[1, 1]
+    K[0, 2], K[1, 2] = s * (K[0, 2] + 0.5) - 0.5, s * (K[1, 2] + 0.5) - 0.5
+    return CameraIntrinsics(width, height, K, cal.dist.copy(), cal.rms_px, cal.flags)
+
+
 @dataclass(frozen=True, eq=False)
 class DeviceCamera:
     """One browser camera: its model (no pose: it moves) and where its intrinsics came from."""
 
     model: CameraModel
-    intrinsics: str  # "calibration <file>" or "guess: hfov 65.0 deg"
+    # "calibration <file>" (maybe "... scaled from WxH") or "guess: hfov 65.0 deg"
+    intrinsics: str
 
     @property
     def name(self) -> str:
@@ -109,6 +126,8 @@ class BrowserCameras:
             name: (str(p), load_intrinsics(p)) for name, p in (calibrations or {}).items()
         }
         self.reserved = set(reserved)
+        # Calibrations made on the device pages: name -> (width, height) -> (file, intrinsics)
+        self.learned: dict[str, dict[tuple[int, int], tuple[str, CameraIntrinsics]]] = {}
         self.devices: dict[str, DeviceCamera] = {}
         self.pages: dict[str, str] = {}  # the page that set each device up, when it said
         self.last_frame_s: dict[str, float] = {}
@@ -146,7 +165,10 @@ class BrowserCameras:
                 raise UploadError(f"{key}: expected an integer 16..{MAX_SIDE_PX}, got {v!r:.40}")
         if name not in self.devices and len(self.devices) >= MAX_DEVICES:
             raise UploadError(f"at most {MAX_DEVICES} devices")
-        if name in self.calibrations:
+        learned = self._learned(name, width, height)
+        if learned is not None:
+            dev = learned
+        elif name in self.calibrations:
             path, cal = self.calibrations[name]
             if (width, height) != (cal.width, cal.height):
                 raise UploadError(
@@ -160,11 +182,36 @@ class BrowserCameras:
                 raise UploadError(f"hfov_deg: expected degrees 20..150, got {hfov!r:.40}")
             K = guessed_intrinsics(width, height, float(hfov))
             model = CameraModel(name, width, height, K, np.zeros(5))
-            dev = DeviceCamera(model, f"guess: hfov {float(hfov):.1f} deg")
+            sizes = ", ".join(f"{w}x{h}" for w, h in sorted(self.learned.get(name, {})))
+            only = f" (calibrated at {sizes} only)" if sizes else ""
+            dev = DeviceCamera(model, f"guess: hfov {float(hfov):.1f} deg{only}")
         self.devices[name] = dev
         if page is not None:
             self.pages[name] = page
         return dev
+
+    def _learned(self, name: str, width: int, height: int) -> DeviceCamera | None:
+        """The device at this size from a calibration made on its page, if one fits."""
+        made = self.learned.get(name, {})
+        if (width, height) in made:
+            path, cal = made[width, height]
+            return DeviceCamera(cal.camera_model(name), f"calibration {path}")
+        for (w, h), (path, cal) in sorted(made.items()):
+            if w * height == h * width:
+                scaled = scaled_intrinsics(cal, width, height)
+                how = f"calibration {path} scaled from {w}x{h}"
+                return DeviceCamera(scaled.camera_model(name), how)
+        return None
+
+    def remember(self, name: str, cal: CameraIntrinsics, path: str) -> DeviceCamera | None:
+        """Keep a calibration made for device ``name`` (file ``path``); the device, if set
+        up at that size, uses it from now on (returned), and so does every later set-up."""
+        self.learned.setdefault(name, {})[cal.width, cal.height] = (path, cal)
+        dev = self.devices.get(name)
+        if dev is None or (dev.model.width, dev.model.height) != (cal.width, cal.height):
+            return None
+        self.devices[name] = DeviceCamera(cal.camera_model(name), f"calibration {path}")
+        return self.devices[name]
 
     def device(self, name: str) -> DeviceCamera:
         dev = self.devices.get(name)

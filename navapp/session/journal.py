@@ -308,6 +308,21 @@ class Session:
     def points_cleared(self) -> None:
         self._append("points_cleared", {})
 
+    def device_calibration(
+        self, name: str, size: tuple[int, int], file: Path, rms_px: float | None
+    ) -> None:
+        """Journal a browser device's calibration, written beforehand to ``file`` (in the
+        folder's ``calibrations/``), with its checksum: a restart takes it up again."""
+        data = {
+            "name": name,
+            "width": int(size[0]),
+            "height": int(size[1]),
+            "file": file.name,
+            "sha256": hashlib.sha256(file.read_bytes()).hexdigest(),
+            "rms_px": rms_px,
+        }
+        self._append("device_calibration", data)
+
     def use_rig(
         self, rig: dict, files: Iterable[str | Path] = (), source: str = "config"
     ) -> str | None:

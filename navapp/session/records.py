@@ -30,6 +30,9 @@ none of these kinds and replay as before.
 ``mep`` {pulse_seq, mep} is the MEP of the pulse journalled as record ``pulse_seq``
 (``MepResult.to_json``), appended once the EMG after the pulse has arrived: the pulse is on
 disk at once, and the journal stays append-only.
+``device_calibration`` {name, width, height, file, sha256, rms_px}: a browser device's camera
+calibrated from its page (``calibrations/<file>``), used again for a device of that name at
+that resolution; a later one for the same name and size replaces it.
 ``active`` is the active target after the change, so replay never re-derives app policy.
 """
 
@@ -66,6 +69,7 @@ KINDS = (
     "target_pending_cancelled",
     "undo",
     "mep",
+    "device_calibration",
 )
 
 

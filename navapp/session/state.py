@@ -105,6 +105,8 @@ class SessionState:
     bad_lines: int = 0
     pending: PendingTarget | None = None
     undo_stack: list[Undoable] = field(default_factory=list)
+    # "<name> <width>x<height>" -> the latest device_calibration record's data
+    device_calibrations: dict[str, dict] = field(default_factory=dict)
 
     @property
     def restored(self) -> bool:
@@ -183,6 +185,11 @@ class SessionState:
             self.pending = None
         elif kind == "undo":
             self._undo(d)
+        elif kind == "device_calibration":
+            w, h = int(d["width"]), int(d["height"])
+            if not isinstance(d.get("file"), str) or not isinstance(d.get("sha256"), str):
+                raise ValueError("device_calibration: no file or sha256")
+            self.device_calibrations[f"{d['name']} {w}x{h}"] = d
 
     def pulse_index(self, seq: int) -> int:
         """The index in ``pulses`` of the pulse journalled as record ``seq``."""

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from navapp.calibration.boards import BoardError, BoardSpec
+from navapp.calibration.boards import DEFAULT_BOARD, BoardError, BoardSpec
 from navapp.server.scene.notify import notify
 from navapp.server.service.app import NavApp
 from navapp.server.service.errors import AppError
@@ -27,9 +27,11 @@ class CalibrationPanel:
         self.gui_cal = {
             "camera": g.add_dropdown("Camera", options=tuple(self.app.rig.camera_names)),
             "board": g.add_dropdown("Board", options=("chessboard", "charuco")),
-            "cols": g.add_number("Columns", 9, min=2, max=60, step=1),
-            "rows": g.add_number("Rows", 6, min=2, max=60, step=1),
-            "square_mm": g.add_number("Square (mm)", 25.0, min=1.0, max=500.0, step=0.1),
+            "cols": g.add_number("Columns", DEFAULT_BOARD.cols, min=2, max=60, step=1),
+            "rows": g.add_number("Rows", DEFAULT_BOARD.rows, min=2, max=60, step=1),
+            "square_mm": g.add_number(
+                "Square (mm)", DEFAULT_BOARD.square_m * 1e3, min=1.0, max=500.0, step=0.1
+            ),
             "marker_mm": g.add_number("Marker (mm, ChArUco)", 18.0, min=1.0, max=500.0, step=0.1),
         }
         for label, action, color in (

@@ -3,8 +3,9 @@
 Two steps, each fed by the capture stage and worked in one background thread, so a
 slow detection never delays tracking (it skips frame sets instead):
 
-* ``LiveIntrinsics``: a board waved before one camera. Every frame set (at most a few
-  per second) is searched for the board; views unlike the ones kept so far are kept,
+* ``LiveIntrinsics``: a board waved before one camera (a rig camera here, a browser
+  device in ``device_calibration.py``). Every frame (at most a few per second) is
+  searched for the board; views unlike the ones kept so far are kept,
   with their image, and the image cells the board's corners have covered are drawn
   over the live frame (the coverage view in the browser). Calibrating runs the same
   selection and OpenCV calibration as ``navapp calibrate intrinsics``.
@@ -112,8 +113,8 @@ class LiveIntrinsics:
         """Look for the board in one frame (a worker thread); True if the view was kept."""
         if (grey.shape[1], grey.shape[0]) != self.image_size:
             self.error = (
-                f"{self.camera.name}: frame is {grey.shape[1]}x{grey.shape[0]}, the rig says "
-                f"{self.camera.width}x{self.camera.height}"
+                f"{self.camera.name}: frame is {grey.shape[1]}x{grey.shape[0]}, the capture is "
+                f"for {self.camera.width}x{self.camera.height}"
             )
             return False
         view = self._detector.detect(grey, name)
@@ -206,6 +207,20 @@ class LiveIntrinsics:
         text = f"{self.camera.name}: {n} views, coverage {100 * float(np.mean(hits > 0)):.0f} %"
         cv2.putText(rgb, text, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 2)
         return rgb
+
+    def coverage_cells(self) -> dict:
+        """The coverage as a page draws it over its own live image: ``grid`` (cells across,
+        down), ``cells`` (rows of 0/1, top row first: a kept view's corner fell there) and
+        ``corners_px`` (the board's corners in the last frame looked at, or None)."""
+        with self._lock:
+            cells = (self.hits > 0).astype(int).tolist()
+            got = self._preview
+        view = None if got is None else got[1]
+        return {
+            "grid": list(COVERAGE_GRID),
+            "cells": cells,
+            "corners_px": None if view is None else np.round(view.corners_px, 1).tolist(),
+        }
 
     def status(self) -> IntrinsicsStatus:
         with self._lock:

@@ -33,12 +33,14 @@ import cv2
 import numpy as np
 import simplejpeg
 
+from navapp.calibration.intrinsics import CameraIntrinsics
 from navapp.cameras.browser import BrowserCameras, DeviceCamera, UploadError
 from navapp.clock import now_s
 from navapp.config import Rig
 from navapp.frames import CameraFrame, FrameError
 from navapp.geometry import as_list, inv_T, project_points
 from navapp.pipeline import NavState
+from navapp.server.service.device_calibration import DeviceCalibrations
 from navapp.server.service.views import (
     BRAIN_ALPHA,
     STIM_BGR,
@@ -250,16 +252,28 @@ class DeviceHub:
         self._brain: BrainOverlay | None = None
         # One thread for every device: each tracker's detector is only ever used by it.
         self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="navapp-device")
+        self.calibration = DeviceCalibrations(self)  # from their pages (device_calibration.py)
+        self.calibration.restore()
 
     def register(self, name: str, width: int, height: int, **options: Any):
         """Set up a device (``options``: ``hfov_deg``, ``page``, as
         ``BrowserCameras.register``) with its own tracker."""
         dev = self.cameras.register(name, width, height, **options)
+        self.calibration.registered(name, width, height)
         if self._brain is None:  # decimated once (~0.1 s), shared by every device
             self._brain = BrainOverlay.from_anatomy(self.app.anatomy)
         self.trackers[name] = DeviceTracker(dev, self.app.rig, self._brain)
         self.latest.pop(name, None)
         self._answered[name] = deque(maxlen=FPS_WINDOW)
+        return dev
+
+    def use_calibration(self, name: str, cal: CameraIntrinsics, path: str) -> DeviceCamera:
+        """Track ``name`` with calibrated intrinsics from its next frame on: a new tracker."""
+        dev = self.cameras.remember(name, cal, path)
+        if dev is None:
+            raise UploadError(f"device {name!r} is not set up at {cal.width}x{cal.height}")
+        self.trackers[name] = DeviceTracker(dev, self.app.rig, self._brain)
+        self.latest.pop(name, None)
         return dev
 
     async def upload(self, name: str, data: bytes) -> DeviceView:
@@ -294,6 +308,7 @@ class DeviceHub:
             d["reprojection_px"] = d["residual_px"]
             d["calibrated"] = is_calibrated(self.cameras.device(name))
             d["fps"] = self.fps(name)
+            d["calibrating"] = name in self.calibration.steps
         return out
 
     def fps(self, name: str) -> float:

@@ -6,7 +6,8 @@ TLS, the Host and Origin checks and the access token (``guard.py``: who may talk
 front door). Bad input gets a 4xx JSON answer ``{"error": ...}``; nothing a request does
 can stop tracking (handlers only touch app state on the app's loop, never block it). The
 handlers live by resource: ``pages``, ``targets``, ``session``, ``cameras``,
-``scene_api`` (what a browser device draws), ``calibration``; ``build_web_app`` lists every route.
+``scene_api`` (what a browser device draws), ``calibration``, ``device_calibration`` (a
+browser device's camera, from its page); ``build_web_app`` lists every route.
 """
 
 from __future__ import annotations
@@ -27,7 +28,16 @@ from navapp.netaddr import lan_address
 from navapp.server.scene.view import SceneView
 from navapp.server.service.app import NavApp
 from navapp.server.service.devices import DeviceHub
-from navapp.server.web import calibration, cameras, pages, scene_api, session, targets, viser_proxy
+from navapp.server.web import (
+    calibration,
+    cameras,
+    device_calibration,
+    pages,
+    scene_api,
+    session,
+    targets,
+    viser_proxy,
+)
 from navapp.server.web.guard import DoorPolicy, guard_middleware
 from navapp.server.web.middleware import errors_middleware, headers_middleware
 from navapp.server.web.request import (
@@ -112,6 +122,8 @@ def build_web_app(
     r.add_get("/api/devices", cameras.list_devices)
     r.add_post("/api/devices", cameras.add_device)
     r.add_get("/api/devices/{name}/frame.jpg", cameras.device_frame)
+    r.add_get("/api/devices/{name}/calibration", device_calibration.device_calibration)
+    r.add_post("/api/devices/{name}/calibration/{action}", device_calibration.device_calibration)
     r.add_get("/api/sim/handheld.jpg", cameras.sim_handheld_frame)
     r.add_get("/api/scene/head.glb", scene_api.head_glb)
     r.add_get("/api/scene/state", scene_api.state)
