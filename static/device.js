@@ -8,6 +8,7 @@
 import * as THREE from "three";
 import {GLTFLoader} from "/static/vendor/three/addons/loaders/GLTFLoader.js";
 import {columnMajor, projectionMatrix, viewMatrix} from "/static/device_camera.js";
+import {Calibration} from "/static/device_calibration.js";
 
 const $ = (id) => document.getElementById(id);
 const video = $("video");
@@ -16,6 +17,8 @@ const STATS_N = 60;  // frames the latencies and the frame rate are measured ove
 const REPROJECTION_WARN_PX = 2;
 const STIM_RADIUS_M = 0.0035;  // as the 3D view's
 const TARGET_RADIUS_M = 0.003;
+const QUIET_MS = 2000;  // no message on the live channel for this long: poll the scene state
+const SCENE_EVENTS = new Set(["targets", "registration", "pending"]);  // what changes it
 
 // ---- secure context ---------------------------------------------------------------------
 function needsHttps(why) {
@@ -30,6 +33,7 @@ function needsHttps(why) {
 // ---- the scene ----------------------------------------------------------------------------
 // navapp's colours are sRGB bytes, as on every other page.
 function rgb(c) { return new THREE.Color().setRGB(c[0] / 255, c[1] / 255, c[2] / 255, THREE.SRGBColorSpace); }
+function bytes(colour) { return colour.getRGB(new THREE.Color(), THREE.SRGBColorSpace).toArray().map((v) => Math.round(255 * v)); }
 
 class DeviceScene {
   constructor() {
@@ -44,16 +48,18 @@ class DeviceScene {
     this.targets = new THREE.Group();
     for (const g of [this.mri, this.coil]) { g.matrixAutoUpdate = false; g.visible = false; }
     this.scene.add(this.mri, this.coil, this.targets);
-    this.stim = this.marker(STIM_RADIUS_M, [255, 120, 0]);
-    this.pending = this.marker(TARGET_RADIUS_M, [200, 60, 220]);
-    this.style = null;
+    this.stim = this.marker(STIM_RADIUS_M);
+    this.pending = this.marker(TARGET_RADIUS_M);
+    this.axis = new THREE.Line(new THREE.BufferGeometry(), new THREE.LineBasicMaterial());
+    this.coil.add(this.axis);
+    this.style = null;  // the 3D view's palette (GET /api/scene/state): every colour below
   }
 
-  marker(radius, colour) {
+  marker(radius) {
     // Marks are drawn last (transparent pass), over the cortex they lie on and over the
     // see-through scalp and coil: the stimulation point under the wings stays visible.
     const m = new THREE.Mesh(new THREE.SphereGeometry(radius, 20, 12),
-      new THREE.MeshBasicMaterial({color: rgb(colour), depthTest: false, transparent: true}));
+      new THREE.MeshBasicMaterial({depthTest: false, transparent: true}));
     m.renderOrder = 10;
     m.visible = false;
     this.scene.add(m);
@@ -77,26 +83,51 @@ class DeviceScene {
 
   material(name) {
     if (name === "cortex") return new THREE.MeshLambertMaterial({vertexColors: true});
-    const s = this.style || {scalp: {rgb: [230, 190, 160], opacity: 0.18}, coil: {rgb: [60, 60, 70], opacity: 0.45}};
-    const part = name === "scalp" ? s.scalp : s.coil;
-    return new THREE.MeshLambertMaterial({color: rgb(part.rgb), transparent: true, opacity: part.opacity,
-      side: THREE.DoubleSide, depthWrite: false});
+    const m = new THREE.MeshLambertMaterial({transparent: true, side: THREE.DoubleSide, depthWrite: false});
+    if (this.style) this.paint(m, name === "scalp" ? this.style.scalp : this.style.coil);
+    return m;
   }
 
-  // The slow state (GET /api/scene/state): registration, targets, pending target.
+  paint(material, part) {
+    material.color.copy(rgb(part.rgb));
+    material.opacity = part.opacity;
+  }
+
+  // The 3D view's colours and opacities on every part (they come with the scene state, so
+  // the page never keeps colours of its own).
+  applyStyle(style) {
+    this.style = style;
+    for (const m of this.mri.children) if (m.name === "scalp") this.paint(m.material, style.scalp);
+    for (const m of this.coil.children) if (m.name.startsWith("coil_")) this.paint(m.material, style.coil);
+    this.stim.material.color.copy(rgb(style.stim));
+    this.pending.material.color.copy(rgb(style.pending));
+    this.axis.material.color.copy(rgb(style.axis));
+  }
+
+  // The colours drawn now, as sRGB bytes (for the tests and a look from the console).
+  palette() {
+    const part = (g, test) => g.children.find((m) => test(m.name));
+    return {
+      scalp: bytes(part(this.mri, (n) => n === "scalp").material.color),
+      coil: bytes(part(this.coil, (n) => n.startsWith("coil_")).material.color),
+      stim: bytes(this.stim.material.color), pending: bytes(this.pending.material.color),
+      axis: bytes(this.axis.material.color),
+      targets: this.targets.children.map((m) => bytes(m.material.color)),
+    };
+  }
+
+  // The slow state (GET /api/scene/state): registration, targets, pending target, colours.
   setState(st) {
-    this.style = st.style;
+    this.applyStyle(st.style);
     this.mri.matrix.fromArray(columnMajor(st.T_head_mri));
     this.mri.matrixWorldNeedsUpdate = true;
     this.mri.visible = true;
-    if (!this.axis) {
-      const [a, b] = st.axis_m;
-      const geom = new THREE.BufferGeometry().setFromPoints([new THREE.Vector3(0, 0, a), new THREE.Vector3(0, 0, b)]);
-      this.axis = new THREE.Line(geom, new THREE.LineBasicMaterial({color: rgb([255, 220, 0])}));
-      this.coil.add(this.axis);
+    const [a, b] = st.axis_m;
+    if (!this.axis.geometry.attributes.position) {
+      this.axis.geometry.setFromPoints([new THREE.Vector3(0, 0, a), new THREE.Vector3(0, 0, b)]);
     }
-    // The state is fetched every second: free the old spheres' buffers, or the GPU memory
-    // of a tablet left on for a session grows without end.
+    // Free the old spheres' buffers on each change, or the GPU memory of a tablet left on
+    // for a session grows with every target edit.
     for (const m of this.targets.children) { m.geometry.dispose(); m.material.dispose(); }
     this.targets.clear();
     this.targetList = st.targets;
@@ -182,7 +213,11 @@ function setMode(mode) {
 function warnings(answer) {
   const out = [];
   const cam = answer && answer.camera;
-  if (cam && !cam.calibrated) out.push(["caution", "UNCALIBRATED camera: field-of-view guess"]);
+  if (cam && !cam.calibrated) {
+    const only = /\(calibrated at (.*) only\)/.exec(cam.intrinsics || "");
+    const at = only ? ` at ${cam.width}x${cam.height} (calibrated at ${only[1]} only)` : "";
+    out.push(["caution", `UNCALIBRATED camera${at}: field-of-view guess · tap "Calibrate camera"`]);
+  }
   if (answer && !answer.tracked) {
     const lost = page.lastPose ? ((performance.now() - page.lastPose.arrived) / 1000).toFixed(0) : null;
     out.push(["bad", lost === null ? "HEAD TAGS NOT IN VIEW" : `HEAD TAGS LOST ${lost} s: last pose shown in grey`]);
@@ -243,10 +278,19 @@ function makeRenderer(canvas, transparent) {
   return r;
 }
 
+// A calibration frame: the image with the board's coverage over it, no 3D scene.
+function renderCalibration(next) {
+  drawImage(next.bitmap);
+  page.calibration.draw($("marks"), next.calib);
+  page.drawn = {calibrating: true, frame: next.calib.frames_seen, views_kept: next.calib.views_kept};
+  $("stats").textContent = "";
+}
+
 function render(sc, renderers, next) {
   const old = page.shown;
   page.shown = next;
   if (old && old.bitmap !== next.bitmap) old.bitmap.close();
+  if (next.calib) { renderCalibration(next); return; }
   const a = next.answer;
   drawImage(next.bitmap);
   if (a.tracked) page.lastPose = next;
@@ -304,6 +348,13 @@ async function step(encoder) {
   encoder.width = width; encoder.height = height;
   encoder.getContext("2d").drawImage(bitmap, 0, 0);
   const blob = await new Promise((done) => encoder.toBlob(done, "image/jpeg", 0.85));
+  if (page.calibration.active) {  // the frame goes to the calibration, not to tracking
+    const calib = await page.calibration.upload(blob);
+    if (!calib) { bitmap.close(); return; }
+    if (page.next) page.next.bitmap.close();
+    page.next = {bitmap, calib, arrived: performance.now()};
+    return;
+  }
   const t0 = performance.now();
   const r = await fetch(`/api/cameras/${encodeURIComponent(page.device.name)}/upload`,
     {method: "POST", body: blob, headers: {"Content-Type": "image/jpeg"}});
@@ -365,15 +416,41 @@ function run() {
   loop();
 }
 
+// The scene's slow state follows the app's live channel (docs/live.md): fetched again on
+// each event that changes it, and when the channel (re)opens. Only while the channel has
+// been quiet for QUIET_MS (dropped, or the server stalled) is it polled, once a second.
+function followScene(refreshState) {
+  page.live = {messages: 0, lastMs: -Infinity, refreshes: {hello: 0, event: 0, poll: 0}};
+  const refresh = (why) => { page.live.refreshes[why] += 1; refreshState(); };
+  navapp.live((msg, at) => {
+    page.live.messages += 1;
+    page.live.lastMs = at;
+    if (msg.type === "state") navapp.showState(msg, at);
+    else if (msg.type === "hello") refresh("hello");
+    else if (msg.type === "event" && SCENE_EVENTS.has(msg.what)) refresh("event");
+  });
+  setInterval(navapp.showLine, 1000);
+  setInterval(() => { if (performance.now() - page.live.lastMs > QUIET_MS) refresh("poll"); }, 1000);
+}
+
 async function main() {
   const sc = await new DeviceScene().load().catch((e) => { navapp.say(`3D scene not loaded: ${e.message}`, true); return null; });
   page.scene = sc;
   const renderers = {overlay: makeRenderer($("gl-overlay"), true), side: makeRenderer($("gl-side"), false)};
   const refreshState = async () => {
-    try { if (sc) sc.setState(await navapp.json("/api/scene/state")); } catch (e) { /* shown by the status line */ }
+    try {
+      if (sc) sc.setState(await navapp.json("/api/scene/state"));
+      if (page.redraw) page.redraw();
+    } catch (e) { /* shown by the status line */ }
   };
-  await refreshState();
-  setInterval(refreshState, 1000);
+  followScene(refreshState);
+  page.calibration = new Calibration((camera) => { page.device = camera; },
+    () => requestAnimationFrame(fitFrames));
+  $("calibrate").onclick = () => {
+    if (page.calibration.active) page.calibration.end(true);
+    else if (page.device) page.calibration.begin(page.device.name);
+    else navapp.say("start the camera first", true);
+  };
   page.redraw = () => {  // the shown frame again (after a change of mode or of the scene)
     if (page.shown) render(sc, renderers, page.shown);
   };

@@ -79,6 +79,7 @@ def scene_state(
             "scalp": {"rgb": SCALP_RGB, "opacity": SCALP_OPACITY},
             "coil": {"rgb": COIL_RGB, "opacity": COIL_OPACITY},
             "stim": STIM,
+            "axis": STIM,  # the coil axis is drawn in the stimulation point's colour
             "target": BLUE,
             "active": GREEN,
             "pending": PENDING,

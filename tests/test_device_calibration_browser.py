@@ -1,0 +1,151 @@
+"""The device page's camera calibration and live updates in real headless Chromium.
+
+Chromium's fake camera plays a chessboard rendered through known intrinsics
+(``tests/test_intrinsics.ChessboardCamera``, as a y4m clip); the page is driven as a
+clinician would: "Calibrate camera", the coverage view filling up, "Calibrate", the
+result, "Accept", and the UNCALIBRATED warning gone. Screenshots at a phone's 390x844
+and a tablet's 1024x768 are written to the test's folder. Also: the scene's state follows
+the live channel (a new target arrives as an event, without polling) and the 3D scene is
+drawn in the 3D view's own colours.
+"""
+
+from __future__ import annotations
+
+import json
+import urllib.request
+
+import cv2
+import numpy as np
+import pytest
+
+from navapp.devtools import CHROMIUM, chromium, start_demo
+from navapp.server.service.device_calibration import READY_VIEWS
+from navapp.server.service.loop_thread import wait_until
+from navapp.sim.handheld import write_y4m
+from tests.test_intrinsics import K_TRUE, ChessboardCamera, H, W
+
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(not CHROMIUM.exists(), reason="chromium is not installed"),
+]
+TIMEOUT_MS = 180_000  # software WebGL and board detection on a loaded machine
+
+
+@pytest.fixture(scope="module")
+def board_clip(tmp_path_factory):
+    """30 board poses, each held for 4 frames (a hand holds the board still a moment)."""
+    camera, rng = ChessboardCamera(), np.random.default_rng(9)
+    images = []
+    for _ in range(30):
+        grey = camera.render(*camera.pose(rng, 45, 0.75), rng)
+        images += [cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)] * 4
+    return write_y4m(tmp_path_factory.mktemp("clip") / "board.y4m", images, fps=15)
+
+
+@pytest.fixture(scope="module")
+def demo(board_clip):
+    from playwright.sync_api import sync_playwright
+
+    th, server = start_demo(image_scale=1 / 3)
+    p = sync_playwright().start()
+    browser = chromium(
+        p,
+        [
+            "--use-fake-device-for-media-stream",
+            "--use-fake-ui-for-media-stream",
+            f"--use-file-for-fake-video-capture={board_clip}",
+        ],
+    )
+    try:
+        assert wait_until(lambda: server.app.frames_tracked > 5, 60)
+        yield server, browser
+    finally:
+        browser.close()
+        p.stop()
+        th.stop()
+
+
+def _get(server, path: str) -> dict:
+    with urllib.request.urlopen(f"http://127.0.0.1:{server.port}{path}", timeout=30) as r:
+        return json.loads(r.read())
+
+
+def _post(server, path: str, body: dict) -> dict:
+    req = urllib.request.Request(
+        f"http://127.0.0.1:{server.port}{path}",
+        json.dumps(body).encode(),
+        {"Content-Type": "application/json"},
+    )
+    with urllib.request.urlopen(req, timeout=30) as r:
+        return json.loads(r.read())
+
+
+def _open(browser, server, size: tuple[int, int]):
+    page = browser.new_page(viewport={"width": size[0], "height": size[1]})
+    page.set_default_timeout(TIMEOUT_MS)
+    page.goto(f"http://127.0.0.1:{server.port}/camera?autostart=1")
+    page.wait_for_function("window.navappDevice && navappDevice.drawn && navappDevice.scene")
+    return page
+
+
+def test_scene_follows_the_live_channel_in_the_3d_views_colours(demo) -> None:
+    server, browser = demo
+    page = _open(browser, server, (1024, 768))
+    try:
+        page.wait_for_function("navappDevice.live.refreshes.hello >= 1")
+        style = _get(server, "/api/scene/state")["style"]
+        pal = page.evaluate("navappDevice.scene.palette()")
+        assert pal["scalp"] == style["scalp"]["rgb"] and pal["coil"] == style["coil"]["rgb"]
+        assert pal["stim"] == style["stim"] and pal["axis"] == style["axis"]
+        assert pal["pending"] == style["pending"]
+        n = len(page.evaluate("navappDevice.scene.targetList"))
+        point = server.app.anatomy.cortex.vertices[100].tolist()
+        _post(server, "/api/targets", {"name": "from the test", "point_mri": point})
+        page.wait_for_function(f"navappDevice.scene.targetList.length === {n + 1}")
+        live = page.evaluate("navappDevice.live")
+        assert live["refreshes"]["event"] >= 1 and live["refreshes"]["poll"] == 0, live
+        assert live["messages"] > 10  # the guidance states come on the same channel
+        pal = page.evaluate("navappDevice.scene.palette()")
+        assert style["target"] in pal["targets"] or style["active"] in pal["targets"]
+    finally:
+        page.close()
+
+
+def test_device_page_calibrates_its_camera(demo, tmp_path) -> None:
+    server, browser = demo
+    page = _open(browser, server, (1024, 768))
+    try:
+        assert "UNCALIBRATED" in page.locator("#warnings").text_content()
+        page.screenshot(path=str(tmp_path / "uncalibrated-1024x768.png"))
+        page.locator("#calibrate").click()
+        page.wait_for_function(
+            "navappDevice.drawn.calibrating && navappDevice.drawn.views_kept >= 3"
+        )
+        assert page.locator("#calib").is_visible()
+        assert "chessboard 9x6" in page.locator("#calib-board").text_content()
+        assert page.locator("#calib-go").is_disabled()  # too few views yet
+        page.screenshot(path=str(tmp_path / "calibrating-1024x768.png"))
+        page.set_viewport_size({"width": 390, "height": 844})
+        page.wait_for_timeout(500)
+        page.screenshot(path=str(tmp_path / "calibrating-390x844.png"))
+        page.set_viewport_size({"width": 1024, "height": 768})
+        page.wait_for_function(f"navappDevice.drawn.views_kept >= {READY_VIEWS}")
+        page.locator("#calib-go").click()
+        page.wait_for_selector("#calib-result:not([hidden])")
+        result = page.locator("#calib-result").text_content()
+        assert "RMS" in result and "fx" in result, result
+        page.screenshot(path=str(tmp_path / "result-1024x768.png"))
+        step = server.app.devices.calibration.steps["tablet"]
+        fx = step.result.intrinsics.K[0, 0]
+        assert abs(fx / K_TRUE[0, 0] - 1) < 0.02, fx  # a JPEG of a browser canvas: 2 %
+        page.locator("#calib-accept").click()
+        page.wait_for_function(
+            """(() => { const d = navappDevice.drawn;
+              return d && !d.calibrating && d.camera && d.camera.calibrated; })()"""
+        )
+        assert "UNCALIBRATED" not in (page.locator("#warnings").text_content() or "")
+        assert not page.locator("#calib").is_visible()
+        assert _get(server, "/api/status")["devices"]["tablet"]["calibrated"]
+        assert (server.app.session_dir / "calibrations" / f"device-tablet-{W}x{H}.yml").is_file()
+    finally:
+        page.close()
