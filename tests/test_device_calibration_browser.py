@@ -111,6 +111,31 @@ def test_scene_follows_the_live_channel_in_the_3d_views_colours(demo) -> None:
         page.close()
 
 
+# A websocket that never opens and closes at once, as a proxy that drops the channel would.
+DEAD_CHANNEL = """window.WebSocket = class {
+  constructor() { setTimeout(() => this.onclose && this.onclose(), 50); }
+  close() {}
+};"""
+
+
+def test_scene_is_polled_while_the_live_channel_is_down(demo) -> None:
+    server, browser = demo
+    page = browser.new_page(viewport={"width": 1024, "height": 768})
+    page.set_default_timeout(TIMEOUT_MS)
+    page.add_init_script(DEAD_CHANNEL)
+    try:
+        page.goto(f"http://127.0.0.1:{server.port}/camera")
+        page.wait_for_function("window.navappDevice && navappDevice.live.refreshes.poll >= 1")
+        n = len(page.evaluate("navappDevice.scene.targetList"))
+        point = server.app.anatomy.cortex.vertices[200].tolist()
+        _post(server, "/api/targets", {"name": "while polling", "point_mri": point})
+        page.wait_for_function(f"navappDevice.scene.targetList.length === {n + 1}")
+        live = page.evaluate("navappDevice.live")
+        assert live["messages"] == 0 and live["refreshes"]["event"] == 0, live
+    finally:
+        page.close()
+
+
 def test_device_page_calibrates_its_camera(demo, tmp_path) -> None:
     server, browser = demo
     page = _open(browser, server, (1024, 768))
