@@ -11,6 +11,8 @@ that says the camera needs https when the page is not a secure context.
 from __future__ import annotations
 
 import json
+from contextlib import contextmanager
+from typing import Any
 
 import cv2
 import numpy as np
@@ -65,18 +67,29 @@ def fake_camera(pw, clip_path, *extra: str):
     )
 
 
-@pytest.fixture(scope="module")
-def demo(clip, pw):
-    th, server = start_demo(
-        image_scale=1 / 3, allow_hosts=(INSECURE_HOST,), handheld=HandheldFeed(seed=1)
-    )
-    browser = fake_camera(pw, clip[0], f"--host-resolver-rules=MAP {INSECURE_HOST} 127.0.0.1")
+@contextmanager
+def demo_with_camera(pw, clip_path, *extra: str, **demo_kw: Any):
+    """The demo tracking, and a Chromium whose camera plays ``clip_path``."""
+    th, server = start_demo(image_scale=1 / 3, **demo_kw)
+    browser = fake_camera(pw, clip_path, *extra)
     try:
         assert wait_until(lambda: server.app.frames_tracked > 5, 60)
         yield server, browser
     finally:
         browser.close()
         th.stop()
+
+
+@pytest.fixture(scope="module")
+def demo(clip, pw):
+    with demo_with_camera(
+        pw,
+        clip[0],
+        f"--host-resolver-rules=MAP {INSECURE_HOST} 127.0.0.1",
+        allow_hosts=(INSECURE_HOST,),
+        handheld=HandheldFeed(seed=1),
+    ) as running:
+        yield running
 
 
 def test_page_camera_projects_as_opencv(demo) -> None:

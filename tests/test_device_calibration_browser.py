@@ -18,17 +18,20 @@ import cv2
 import numpy as np
 import pytest
 
-from navapp.devtools import CHROMIUM, chromium, start_demo
+from navapp.devtools import CHROMIUM
 from navapp.server.service.device_calibration import READY_VIEWS
-from navapp.server.service.loop_thread import wait_until
 from navapp.sim.handheld import write_y4m
+from tests import test_device_browser
 from tests.test_intrinsics import K_TRUE, ChessboardCamera, H, W
 
 pytestmark = [
     pytest.mark.slow,
     pytest.mark.skipif(not CHROMIUM.exists(), reason="chromium is not installed"),
 ]
+pw = test_device_browser.pw  # one Playwright for the module (the fixture)
 TIMEOUT_MS = 180_000  # software WebGL and board detection on a loaded machine
+# The page has its scene's state and follows the channel (then its counts can be read).
+LIVE = "window.navappDevice && navappDevice.live && navappDevice.scene?.targetList"
 
 
 @pytest.fixture(scope="module")
@@ -43,26 +46,9 @@ def board_clip(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def demo(board_clip):
-    from playwright.sync_api import sync_playwright
-
-    th, server = start_demo(image_scale=1 / 3)
-    p = sync_playwright().start()
-    browser = chromium(
-        p,
-        [
-            "--use-fake-device-for-media-stream",
-            "--use-fake-ui-for-media-stream",
-            f"--use-file-for-fake-video-capture={board_clip}",
-        ],
-    )
-    try:
-        assert wait_until(lambda: server.app.frames_tracked > 5, 60)
-        yield server, browser
-    finally:
-        browser.close()
-        p.stop()
-        th.stop()
+def demo(board_clip, pw):
+    with test_device_browser.demo_with_camera(pw, board_clip) as running:
+        yield running
 
 
 def _get(server, path: str) -> dict:
@@ -92,7 +78,7 @@ def test_scene_follows_the_live_channel_in_the_3d_views_colours(demo) -> None:
     server, browser = demo
     page = _open(browser, server, (1024, 768))
     try:
-        page.wait_for_function("navappDevice.live.refreshes.hello >= 1")
+        page.wait_for_function(f"{LIVE} && navappDevice.live.refreshes.hello >= 1")
         style = _get(server, "/api/scene/state")["style"]
         pal = page.evaluate("navappDevice.scene.palette()")
         assert pal["scalp"] == style["scalp"]["rgb"] and pal["coil"] == style["coil"]["rgb"]
@@ -125,7 +111,7 @@ def test_scene_is_polled_while_the_live_channel_is_down(demo) -> None:
     page.add_init_script(DEAD_CHANNEL)
     try:
         page.goto(f"http://127.0.0.1:{server.port}/camera")
-        page.wait_for_function("window.navappDevice && navappDevice.live.refreshes.poll >= 1")
+        page.wait_for_function(f"{LIVE} && navappDevice.live.refreshes.poll >= 1")
         n = len(page.evaluate("navappDevice.scene.targetList"))
         point = server.app.anatomy.cortex.vertices[200].tolist()
         _post(server, "/api/targets", {"name": "while polling", "point_mri": point})

@@ -60,6 +60,11 @@ class UnknownDeviceError(UploadError):
     """A frame for a device that was never set up."""
 
 
+class DeviceBusyError(UploadError):
+    """The device's previous frame is still being worked on (tracked, or looked at for the
+    calibration board): the page sends the next frame after each answer."""
+
+
 def guessed_intrinsics(width: int, height: int, hfov_deg: float = DEFAULT_HFOV_DEG):
     """Pinhole K for an uncalibrated camera: centred principal point, square pixels."""
     f = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)

@@ -28,7 +28,7 @@ from navapp.calibration.intrinsics import (
     load_intrinsics,
     save_calibration,
 )
-from navapp.cameras.browser import UploadError
+from navapp.cameras.browser import DeviceBusyError, UploadError
 from navapp.frames import FrameError
 from navapp.server.service.calibrate import LiveIntrinsics
 from navapp.server.service.errors import AppError
@@ -36,10 +36,6 @@ from navapp.session.journal import CALIBRATIONS
 
 READY_VIEWS = 12  # views kept before "Calibrate" is offered: 10-30 are best, 6 the minimum
 NO_BOARD_FRAMES = 5  # frames in a row without the board before the page says so
-
-
-class CalibrationBusyError(UploadError):
-    """The device's previous calibration frame is still being looked at."""
 
 
 def calibration_file(folder: Path, name: str, size: tuple[int, int]) -> Path:
@@ -110,7 +106,7 @@ class DeviceCalibrations:
         if not step.capturing:
             return self.status(name)
         if name in self._busy:
-            raise CalibrationBusyError(
+            raise DeviceBusyError(
                 f"device {name!r}: the previous frame is still being looked at; "
                 "send the next one after its answer"
             )

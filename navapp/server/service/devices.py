@@ -34,7 +34,7 @@ import numpy as np
 import simplejpeg
 
 from navapp.calibration.intrinsics import CameraIntrinsics
-from navapp.cameras.browser import BrowserCameras, DeviceCamera, UploadError
+from navapp.cameras.browser import BrowserCameras, DeviceBusyError, DeviceCamera, UploadError
 from navapp.clock import now_s
 from navapp.config import Rig
 from navapp.frames import CameraFrame, FrameError
@@ -55,10 +55,6 @@ from navapp.tracking.tracker import Tracker
 AXIS_BEHIND_M = 0.03  # the drawn coil axis starts this far behind the coil centre
 FPS_WINDOW = 30  # answered frames the device's frame rate is measured over
 FPS_STALE_S = 2.0  # a device that has sent nothing for this long has no frame rate
-
-
-class DeviceBusyError(UploadError):
-    """The device's previous frame is still being tracked."""
 
 
 def _pixel(dev: DeviceCamera, T_cam_head: np.ndarray, p_head: np.ndarray) -> list | None:

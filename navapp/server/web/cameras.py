@@ -6,13 +6,14 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections.abc import Awaitable
 from typing import Any
 
 import cv2
 from aiohttp import web
 
-from navapp.cameras.browser import UnknownDeviceError, UploadError
-from navapp.server.service.devices import DeviceBusyError, DeviceHub, annotate_device
+from navapp.cameras.browser import DeviceBusyError, UnknownDeviceError, UploadError
+from navapp.server.service.devices import DeviceHub, annotate_device
 from navapp.server.service.errors import AppError, NotFoundError
 from navapp.server.service.views import annotate
 from navapp.server.web.request import (
@@ -102,15 +103,25 @@ async def upload_frame(request: web.Request) -> web.Response:
             "set up a browser device (POST /api/devices) and upload to its name"
         )
     data = await read_body(request, MAX_UPLOAD_BYTES, "frame")
+
+    async def answer() -> dict:
+        return (await hub.upload(name, data)).to_json()
+
+    return await device_answer(answer())
+
+
+async def device_answer(work: Awaitable[dict], status: int = 200) -> web.Response:
+    """A browser device request's JSON answer, its refusals as the API gives them: an
+    unknown device 404, a device still busy with its last frame 429, else 400."""
     try:
-        view = await hub.upload(name, data)
+        out = await work
     except UnknownDeviceError as e:
         raise NotFoundError(str(e)) from None
     except DeviceBusyError as e:
         return json_error(429, str(e))
     except UploadError as e:
         raise AppError(str(e)) from None
-    return web.json_response(view.to_json())
+    return web.json_response(out, status=status)
 
 
 async def add_device(request: web.Request) -> web.Response:

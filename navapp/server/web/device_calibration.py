@@ -7,13 +7,11 @@ from __future__ import annotations
 from aiohttp import web
 
 from navapp.calibration.boards import DEFAULT_BOARD
-from navapp.cameras.browser import UnknownDeviceError, UploadError
-from navapp.server.service.device_calibration import CalibrationBusyError
 from navapp.server.service.devices import DeviceHub
-from navapp.server.service.errors import AppError, NotFoundError
+from navapp.server.service.errors import NotFoundError
 from navapp.server.web.calibration import board_from_json
-from navapp.server.web.cameras import MAX_UPLOAD_BYTES
-from navapp.server.web.request import DEVICES_KEY, json_error, read_body, read_json
+from navapp.server.web.cameras import MAX_UPLOAD_BYTES, device_answer
+from navapp.server.web.request import DEVICES_KEY, read_body, read_json
 
 ACTIONS = ("start", "frame", "calibrate", "accept", "cancel")
 
@@ -24,26 +22,21 @@ async def device_calibration(request: web.Request) -> web.Response:
     steps = hub.calibration
     name = request.match_info["name"]
     action = request.match_info.get("action")
-    try:
+    if action is not None and action not in ACTIONS:
+        raise NotFoundError(f"unknown calibration action {action!r} ({', '.join(ACTIONS)})")
+
+    async def act() -> dict:
         if request.method == "GET":
-            return web.json_response(steps.status(name))
+            return steps.status(name)
         if action == "frame":
-            data = await read_body(request, MAX_UPLOAD_BYTES, "frame")
-            return web.json_response(await steps.frame(name, data))
-        if action not in ACTIONS:
-            raise NotFoundError(f"unknown calibration action {action!r} ({', '.join(ACTIONS)})")
+            return await steps.frame(name, await read_body(request, MAX_UPLOAD_BYTES, "frame"))
         body = await read_json(request)
         if action == "start":
-            spec = board_from_json(body) if "cols" in body else DEFAULT_BOARD
-            return web.json_response(await steps.start(name, spec), status=201)
+            return await steps.start(name, board_from_json(body) if body else DEFAULT_BOARD)
         if action == "calibrate":
-            return web.json_response(await steps.calibrate(name))
+            return await steps.calibrate(name)
         if action == "accept":
-            return web.json_response(await steps.accept(name))
-        return web.json_response(steps.cancel(name))
-    except UnknownDeviceError as e:
-        raise NotFoundError(str(e)) from None
-    except CalibrationBusyError as e:
-        return json_error(429, str(e))
-    except UploadError as e:
-        raise AppError(str(e)) from None
+            return await steps.accept(name)
+        return steps.cancel(name)
+
+    return await device_answer(act(), status=201 if action == "start" else 200)
