@@ -121,6 +121,7 @@ def valid_bodies(server: Server) -> dict[str, list[dict]]:
         "devices": [DEVICE, {**DEVICE, "hfov_deg": 70}],
         "recording": [{"name": "fuzzrec"}, {}],
         "calibration": [board, charuco, {"frames": 5}, {}],
+        "device_calibration": [{}, {}, board, {**board, "cols": 7}],
     }
 
 
@@ -316,6 +317,23 @@ def makers(server: Server) -> dict[tuple[str, str], Maker]:
         ("POST", "/api/devices"): post(pick("/api/devices"), js("devices")),
         ("GET", "/api/devices/{name}/frame.jpg"): get(
             lambda rng: f"/api/devices/{rng.choice([DEVICE['name'], 'ghost', 'cam0'])}/frame.jpg"
+        ),
+        ("GET", "/api/devices/{name}/calibration"): get(
+            lambda rng: f"/api/devices/{rng.choice([DEVICE['name'], 'ghost'])}/calibration"
+        ),
+        ("POST", "/api/devices/{name}/calibration/{action}"): lambda rng: (
+            (
+                "POST",
+                f"/api/devices/{rng.choice([DEVICE['name']] * 4 + ['ghost'])}/calibration/frame",
+                *jpeg_body(rng, rng.randrange(1000)),
+            )
+            if rng.random() < 0.5
+            else (
+                "POST",
+                f"/api/devices/{rng.choice([DEVICE['name']] * 4 + ['ghost'])}/calibration/"
+                + rng.choice(["start", "start", "calibrate", "accept", "cancel", "nope"]),
+                *json_body(rng, valid["device_calibration"]),
+            )
         ),
         ("GET", "/api/sim/handheld.jpg"): get(pick("/api/sim/handheld.jpg")),
         ("GET", "/api/scene/head.glb"): get(pick("/api/scene/head.glb")),
