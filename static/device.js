@@ -9,6 +9,7 @@ import * as THREE from "three";
 import {GLTFLoader} from "/static/vendor/three/addons/loaders/GLTFLoader.js";
 import {columnMajor, projectionMatrix, viewMatrix} from "/static/device_camera.js";
 import {Calibration} from "/static/device_calibration.js";
+import {UndistortedVideo, hasLens} from "/static/device_video.js";
 
 const $ = (id) => document.getElementById(id);
 const video = $("video");
@@ -281,6 +282,7 @@ function makeRenderer(canvas, transparent) {
 // A calibration frame: the image with the board's coverage over it, no 3D scene.
 function renderCalibration(next) {
   drawImage(next.bitmap);
+  $("image-gl").style.visibility = "hidden";  // the board's own image, as captured
   page.calibration.draw($("marks"), next.calib);
   page.drawn = {calibrating: true, frame: next.calib.frames_seen, views_kept: next.calib.views_kept};
   $("stats").textContent = "";
@@ -292,11 +294,15 @@ function render(sc, renderers, next) {
   if (old && old.bitmap !== next.bitmap) old.bitmap.close();
   if (next.calib) { renderCalibration(next); return; }
   const a = next.answer;
+  const cam = a.camera;
   drawImage(next.bitmap);
+  // Overlay: the image through the pinhole the 3D layer is drawn with (device_video.js).
+  const undistorted = page.mode === "overlay" && hasLens(cam.dist);
+  if (undistorted) page.video.draw(next.bitmap, cam);
+  $("image-gl").style.visibility = undistorted ? "visible" : "hidden";
   if (a.tracked) page.lastPose = next;
   const posed = a.tracked ? next : page.lastPose;
   $("views").classList.toggle("lost", !a.tracked);
-  const cam = a.camera;
   if (posed && sc) {
     const pa = posed.answer;
     sc.setFrame(pa.scene);
@@ -314,7 +320,7 @@ function render(sc, renderers, next) {
   }
   page.drawn = {frame: a.frame, tracked: a.tracked, posed_frame: posed ? posed.answer.frame : null,
     T_cam_head: posed ? posed.answer.T_cam_head : null, scene: posed ? posed.answer.scene : null,
-    camera: cam, mode: page.mode, reprojection_px: a.reprojection_px};
+    camera: cam, mode: page.mode, reprojection_px: a.reprojection_px, undistorted};
   warnings(a);
   $("stats").textContent = statsText();
 }
@@ -349,7 +355,7 @@ async function step(encoder) {
   encoder.getContext("2d").drawImage(bitmap, 0, 0);
   const blob = await new Promise((done) => encoder.toBlob(done, "image/jpeg", 0.85));
   if (page.calibration.active) {  // the frame goes to the calibration, not to tracking
-    const calib = await page.calibration.upload(blob);
+    const calib = await page.calibration.upload(blob).catch((e) => { bitmap.close(); throw e; });
     if (!calib) { bitmap.close(); return; }
     if (page.next) page.next.bitmap.close();
     page.next = {bitmap, calib, arrived: performance.now()};
@@ -437,6 +443,7 @@ async function main() {
   const sc = await new DeviceScene().load().catch((e) => { navapp.say(`3D scene not loaded: ${e.message}`, true); return null; });
   page.scene = sc;
   const renderers = {overlay: makeRenderer($("gl-overlay"), true), side: makeRenderer($("gl-side"), false)};
+  page.video = new UndistortedVideo($("image-gl"));
   const refreshState = async () => {
     try {
       if (sc) sc.setState(await navapp.json("/api/scene/state"));

@@ -24,6 +24,7 @@ export class Calibration {
 
   async begin(name) {
     this.message(null);
+    if (!name) return;
     try {
       this.status = await navapp.json(`${this.url(name)}/start`, {method: "POST", body: "{}"});
     } catch (e) {
@@ -43,7 +44,11 @@ export class Calibration {
     const r = await fetch(`${this.url()}/frame`, {method: "POST", body: blob, headers: {"Content-Type": "image/jpeg"}});
     const answer = await r.json();
     if (r.status === 429) return null;
-    if (!r.ok) { this.message(answer.error); return null; }
+    if (!r.ok) {  // said in the panel, with a way to start again; the page's loop backs off
+      this.message(answer.error);
+      $("calib-again").hidden = false;
+      throw new Error(answer.error);
+    }
     this.status = answer;
     return answer;
   }

@@ -11,6 +11,7 @@ drawn in the 3D view's own colours.
 
 from __future__ import annotations
 
+import base64
 import json
 import urllib.request
 
@@ -72,6 +73,41 @@ def _open(browser, server, size: tuple[int, int]):
     page.goto(f"http://127.0.0.1:{server.port}/camera?autostart=1")
     page.wait_for_function("window.navappDevice && navappDevice.drawn && navappDevice.scene")
     return page
+
+
+def _canvas_grey(page, canvas_id: str) -> np.ndarray:
+    url = page.evaluate(f"document.getElementById('{canvas_id}').toDataURL('image/png')")
+    data = np.frombuffer(base64.b64decode(url.split(",", 1)[1]), np.uint8)
+    return cv2.imdecode(data, cv2.IMREAD_GRAYSCALE)
+
+
+def _off_homography_px(grey: np.ndarray) -> float | None:
+    """RMS distance (px) of the board's corners from the best homography of the board
+    plane: 0 for a pinhole image (up to detection noise), more the more the lens bends."""
+    ok, corners = cv2.findChessboardCorners(grey, (9, 6))
+    if not ok:
+        return None
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 40, 1e-4)
+    corners = cv2.cornerSubPix(grey, corners, (5, 5), (-1, -1), crit).reshape(-1, 2)
+    board = np.array([(j, i) for i in range(6) for j in range(9)], np.float64)
+    Hm, _ = cv2.findHomography(board, corners, 0)
+    fit = cv2.perspectiveTransform(board.reshape(-1, 1, 2), Hm).reshape(-1, 2)
+    return float(np.sqrt(np.mean(np.sum((fit - corners) ** 2, axis=1))))
+
+
+def _straightness(page) -> tuple[float, float]:
+    """On one frame the page drew undistorted: the board as captured (``#image``) and as
+    drawn under the 3D layer (``#image-gl``), each off its homography (px)."""
+    for _ in range(30):
+        page.wait_for_function("navappDevice.drawn && navappDevice.drawn.undistorted")
+        page.evaluate("navappDevice.paused = true")
+        raw = _off_homography_px(_canvas_grey(page, "image"))
+        pinhole = _off_homography_px(_canvas_grey(page, "image-gl"))
+        page.evaluate("navappDevice.paused = false")
+        if raw is not None and pinhole is not None:
+            return raw, pinhole
+        page.wait_for_timeout(300)  # the next pose of the board: this one left the image
+    raise AssertionError("no frame whose board was whole in both images")
 
 
 def test_scene_follows_the_live_channel_in_the_3d_views_colours(demo) -> None:
@@ -156,6 +192,11 @@ def test_device_page_calibrates_its_camera(demo, tmp_path) -> None:
         )
         assert "UNCALIBRATED" not in (page.locator("#warnings").text_content() or "")
         assert not page.locator("#calib").is_visible()
+        # The lens is strong (k1 -0.28): drawn through the pinhole, the board is straight.
+        raw, pinhole = _straightness(page)
+        print(f"board off a homography: {raw:.2f} px as captured, {pinhole:.2f} px undistorted")
+        assert pinhole < 0.15 and raw > 3 * pinhole
+        page.screenshot(path=str(tmp_path / "calibrated-1024x768.png"))
         assert _get(server, "/api/status")["devices"]["tablet"]["calibrated"]
         assert (server.app.session_dir / "calibrations" / f"device-tablet-{W}x{H}.yml").is_file()
     finally:
