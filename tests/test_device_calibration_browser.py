@@ -95,19 +95,25 @@ def _off_homography_px(grey: np.ndarray) -> float | None:
     return float(np.sqrt(np.mean(np.sum((fit - corners) ** 2, axis=1))))
 
 
-def _straightness(page) -> tuple[float, float]:
-    """On one frame the page drew undistorted: the board as captured (``#image``) and as
-    drawn under the 3D layer (``#image-gl``), each off its homography (px)."""
-    for _ in range(30):
-        page.wait_for_function("navappDevice.drawn && navappDevice.drawn.undistorted")
-        page.evaluate("navappDevice.paused = true")
+def _straightness(page, frames: int = 3) -> tuple[float, float]:
+    """Over a few frames the page drew undistorted: the board as captured (``#image``)
+    and as drawn under the 3D layer (``#image-gl``), each off its homography (px, mean)."""
+    got: list[tuple[float, float]] = []
+    last = None
+    for _ in range(40):
+        page.wait_for_function(
+            "(last) => navappDevice.drawn.undistorted && navappDevice.drawn.frame !== last",
+            arg=last,
+        )
+        last = page.evaluate("navappDevice.paused = true; navappDevice.drawn.frame")
         raw = _off_homography_px(_canvas_grey(page, "image"))
         pinhole = _off_homography_px(_canvas_grey(page, "image-gl"))
         page.evaluate("navappDevice.paused = false")
         if raw is not None and pinhole is not None:
-            return raw, pinhole
-        page.wait_for_timeout(300)  # the next pose of the board: this one left the image
-    raise AssertionError("no frame whose board was whole in both images")
+            got.append((raw, pinhole))
+            if len(got) == frames:
+                return tuple(np.mean(got, axis=0))
+    raise AssertionError(f"only {len(got)} frames whose board was whole in both images")
 
 
 def test_scene_follows_the_live_channel_in_the_3d_views_colours(demo) -> None:
