@@ -43,13 +43,16 @@ export class UndistortedVideo {
     this.scene.add(quad);
     this.camera = new THREE.Camera();
     this.texture = null;
+    this.size = [0, 0];
   }
 
   // The frame through the pinhole of ``camera`` (K, dist, width, height of its answer).
   draw(bitmap, camera) {
     const {width, height} = bitmap;
-    if (!this.texture || this.texture.image.width !== width || this.texture.image.height !== height) {
+    // The last frame's bitmap is closed by now (its size reads 0): compare with our own.
+    if (!this.texture || this.size[0] !== width || this.size[1] !== height) {
       if (this.texture) this.texture.dispose();
+      this.size = [width, height];
       this.texture = new THREE.Texture(bitmap);
       Object.assign(this.texture, {flipY: false, colorSpace: THREE.NoColorSpace, generateMipmaps: false,
         minFilter: THREE.LinearFilter, magFilter: THREE.LinearFilter});

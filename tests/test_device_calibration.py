@@ -121,6 +121,14 @@ def test_device_calibration_recovers_the_camera_and_is_remembered(
     finally:
         _close(again)
 
+    path.write_text(path.read_text().replace("avg_reprojection_error", "avg_reprojection_err"))
+    edited = _hub(anatomy, session)  # a file changed behind the journal's back is not used
+    try:
+        assert not is_calibrated(edited.register("phone", W, H))
+        assert any("changed since it was journalled" in e for e in edited.app.errors)
+    finally:
+        _close(edited)
+
 
 def test_device_calibration_bad_input_gets_one_line_answers(
     anatomy, board_frames, tmp_path

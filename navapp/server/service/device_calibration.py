@@ -18,6 +18,7 @@ registers again at that resolution, in this run or after a restart, is calibrate
 from __future__ import annotations
 
 import asyncio
+import hashlib
 from pathlib import Path
 from typing import Any
 
@@ -56,15 +57,18 @@ class DeviceCalibrations:
     def restore(self) -> None:
         """Take up the calibrations the session journal holds (at start)."""
         folder = self.app.session.folder
+        if folder is None:  # a journal in memory: nothing from before this run
+            return
         for d in self.app.session.state.device_calibrations.values():
-            if folder is None:
-                return
             path = folder / CALIBRATIONS / d["file"]
             size = (int(d["width"]), int(d["height"]))
             try:
+                if hashlib.sha256(path.read_bytes()).hexdigest() != d["sha256"]:
+                    raise CalibrationError(f"{path}: changed since it was journalled")
                 cal = load_intrinsics(path, expected_size=size)
-            except CalibrationError as e:
-                self.app.errors.append(f"device {d['name']}: calibration not used ({e})")
+            except (CalibrationError, OSError) as e:
+                why = e if isinstance(e, CalibrationError) else f"{path}: {e.strerror}"
+                self.app.errors.append(f"device {d['name']}: calibration not used ({why})")
                 continue
             self.hub.cameras.remember(str(d["name"]), cal, str(path))
 
