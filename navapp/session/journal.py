@@ -309,16 +309,17 @@ class Session:
         self._append("points_cleared", {})
 
     def device_calibration(
-        self, name: str, size: tuple[int, int], file: Path, rms_px: float | None
+        self, name: str, size: tuple[int, int], file: Path, sha256: str, rms_px: float | None
     ) -> None:
         """Journal a browser device's calibration, written beforehand to ``file`` (in the
-        folder's ``calibrations/``), with its checksum: a restart takes it up again."""
+        folder's ``calibrations/``), with its checksum ``sha256``: a restart takes it up
+        again if the file still has it."""
         data = {
             "name": name,
             "width": int(size[0]),
             "height": int(size[1]),
             "file": file.name,
-            "sha256": hashlib.sha256(file.read_bytes()).hexdigest(),
+            "sha256": sha256,
             "rms_px": rms_px,
         }
         self._append("device_calibration", data)

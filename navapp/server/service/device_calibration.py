@@ -43,6 +43,16 @@ def calibration_file(folder: Path, name: str, size: tuple[int, int]) -> Path:
     return folder / CALIBRATIONS / f"device-{name}-{size[0]}x{size[1]}.yml"
 
 
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _save(result: Any, path: Path) -> str:
+    """Write the calibration (a worker thread) and give the checksum the journal keeps."""
+    save_calibration(result, path)
+    return _sha256(path)
+
+
 class DeviceCalibrations:
     """The calibration captures of a ``DeviceHub``'s devices, one per device at a time."""
 
@@ -63,7 +73,7 @@ class DeviceCalibrations:
             path = folder / CALIBRATIONS / d["file"]
             size = (int(d["width"]), int(d["height"]))
             try:
-                if hashlib.sha256(path.read_bytes()).hexdigest() != d["sha256"]:
+                if _sha256(path) != d["sha256"]:
                     raise CalibrationError(f"{path}: changed since it was journalled")
                 cal = load_intrinsics(path, expected_size=size)
             except (CalibrationError, OSError) as e:
@@ -149,20 +159,16 @@ class DeviceCalibrations:
         step = self._step(name)
         if step.result is None:
             raise AppError(f"device {name!r}: calibrate before accepting")
-        dev = self.hub.cameras.device(name)
-        size = (dev.model.width, dev.model.height)
-        if size != step.image_size:  # re-set at another size while the answer was shown
-            self.registered(name, *size)
-            raise AppError(self.dropped[name])
+        size = step.image_size  # ``registered`` ends a capture whose device changed size
         path = calibration_file(self.app.scratch_folder(), name, size)
         path.parent.mkdir(parents=True, exist_ok=True)
         loop = asyncio.get_running_loop()
         try:
-            await loop.run_in_executor(self.app.request_pool, save_calibration, step.result, path)
+            sha256 = await loop.run_in_executor(self.app.request_pool, _save, step.result, path)
         except CalibrationError as e:
             raise AppError(str(e)) from None
         intr = step.result.intrinsics
-        self.app.session.device_calibration(name, size, path, intr.rms_px)
+        self.app.session.device_calibration(name, size, path, sha256, intr.rms_px)
         dev = self.hub.use_calibration(name, intr, str(path))
         del self.steps[name]
         return {"accepted": name, "file": str(path), "camera": dev.to_json() | {"calibrated": True}}
@@ -199,22 +205,15 @@ class DeviceCalibrations:
                 f"board not found in the last {misses} frames: show the whole printed board "
                 f"({step.spec.describe()}), flat and well lit"
             )
-        return {
+        return st.to_json() | {
             "device": name,
             "width": step.camera.width,
             "height": step.camera.height,
-            "board": step.spec.describe(),
             "print": f"navapp print-board {step.spec.cli_args()} --out board.pdf",
-            "frames_seen": st.frames_seen,
-            "frames_with_board": st.frames_with_board,
-            "views_kept": st.views_kept,
             "views_needed": READY_VIEWS,
             "ready": st.views_kept >= READY_VIEWS,
-            "coverage": st.coverage,
-            "capturing": st.capturing,
             "hint": hint,
             "result": result,
-            "error": st.error,
             **step.coverage_cells(),
         }
 
