@@ -22,6 +22,9 @@ POINT_ALONG_COIL_Z_M = np.array([0.0, 0.0, 0.020])
 # "still" while slower than STILL_BELOW_MM_S (free-running cameras matter only in motion).
 MOVING_ABOVE_MM_S = 20.0
 STILL_BELOW_MM_S = 2.0
+# The cost of more cameras (issue 14): a preset and its twin with fewer cameras, the same
+# scene and motion; the bench prints the time per frame set of each and the ratio.
+CAMERA_TWINS = {"six": "paper"}
 
 
 def point_speed_mm_s(truth: dict[int, dict]) -> dict[int, float]:
@@ -94,6 +97,8 @@ class RunFigures:
     coil_cameras: list[int] = field(default_factory=list)
     coil_frame_occluded: list[bool] = field(default_factory=list)
     frame_ms: list[float] = field(default_factory=list)
+    frame_cpu_ms: list[float] = field(default_factory=list)  # the process's CPU, all threads
+    cameras: int = 0
     extra: dict = field(default_factory=dict)
 
     @staticmethod
@@ -138,7 +143,7 @@ class RunFigures:
             self._stats(self.rot_err_deg),
             self._stats(self.p20_err_mm),
         )
-        ms = self._stats(self.frame_ms)
+        ms, cpu = self._stats(self.frame_ms), self._stats(self.frame_cpu_ms)
         moving, still = self._stats(self.p20_moving_err_mm), self._stats(self.p20_still_err_mm)
         return {
             "preset": self.preset,
@@ -168,7 +173,9 @@ class RunFigures:
                 "unoccluded": self.coil_multi_camera_pct(unoccluded_only=True),
             },
             "overconfident": self.overconfident(),
+            "cameras": self.cameras,
             "frame_set_ms": {"median": ms[0], "p95": ms[1]},
+            "frame_set_cpu_ms": {"median": cpu[0], "p95": cpu[1]},
             **self.extra,
         }
 
@@ -213,7 +220,46 @@ class BenchReport:
                 f"| {prec_s} | {cov} | {multi['all']:.1f} / {multi['unoccluded']:.1f} | {over} "
                 f"| {f('frame_set_ms', 1)} |"
             )
-        return "\n".join(rows) + "\n\n" + self.motion_table() + f"\n\nmachine: {self.machine}"
+        cost = self.cost_table()
+        tables = [self.motion_table(), *([cost] if cost else [])]
+        return (
+            "\n".join(rows) + "".join(f"\n\n{t}" for t in tables) + f"\n\nmachine: {self.machine}"
+        )
+
+    def cost_pairs(self) -> list[tuple[RunFigures, RunFigures]]:
+        """(fewer cameras, more cameras) runs of ``CAMERA_TWINS``, same detector and fusion."""
+        by_key = {(r.preset, r.detector, r.fusion): r for r in self.runs}
+        pairs = []
+        for r in self.runs:
+            twin = by_key.get((CAMERA_TWINS.get(r.preset), r.detector, r.fusion))
+            if twin is not None:
+                pairs.append((twin, r))
+        return pairs
+
+    def cost_table(self) -> str:
+        """Time per frame set with more cameras, wall and CPU, and the ratio of the medians
+        (issue 14: at most 2.2x from 3 to 6 cameras with ROI tracking); '' without a pair."""
+        pairs = self.cost_pairs()
+        if not pairs:
+            return ""
+        rows = [
+            "| presets | detector | fusion | cameras | ms per frame set (med/p95) "
+            "| CPU ms per frame set (med/p95) | ratio of medians (wall / CPU) |",
+            "|" + "---|" * 7,
+        ]
+        for few, many in pairs:
+            a, b = few.to_json(), many.to_json()
+            fa, fb = _med_p95_formatter(a), _med_p95_formatter(b)
+            wall = b["frame_set_ms"]["median"] / a["frame_set_ms"]["median"]
+            cpu = b["frame_set_cpu_ms"]["median"] / a["frame_set_cpu_ms"]["median"]
+            rows.append(
+                f"| {few.preset} -> {many.preset} | {many.detector} | {many.fusion} "
+                f"| {few.cameras} -> {many.cameras} "
+                f"| {fa('frame_set_ms', 1)} -> {fb('frame_set_ms', 1)} "
+                f"| {fa('frame_set_cpu_ms', 1)} -> {fb('frame_set_cpu_ms', 1)} "
+                f"| {wall:.2f}x / {cpu:.2f}x |"
+            )
+        return "\n".join(rows)
 
     def motion_table(self) -> str:
         """The +20 mm point while the coil moves and while it is still (free-running
@@ -314,8 +360,9 @@ def run_tracking_bench(
                     rig, detector=detector, fusion=fusion, filter_still=still
                 )
                 summary = track_to_file(rec, out, pipeline, progress=False)
-                fig = RunFigures(preset, detector, label, summary.frames)
+                fig = RunFigures(preset, detector, label, summary.frames, cameras=len(rig.cameras))
                 fig.frame_ms = summary.per_frame_ms
+                fig.frame_cpu_ms = summary.per_frame_cpu_ms
                 evaluate(rec, out, fig, rig)
                 runs.append(fig)
                 print(

@@ -31,6 +31,7 @@ PRESETS = (
     "unsync",
     "unsync-sync",
     "paper-multitag",
+    "six",
 )
 
 

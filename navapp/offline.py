@@ -39,6 +39,9 @@ class TrackSummary:
     warnings: list[str] = field(default_factory=list)
     wall_s: float = 0.0
     per_frame_ms: list[float] = field(default_factory=list)
+    # the process's CPU time per frame set (every thread): the work done, which other jobs
+    # on a shared machine do not inflate as they do the wall time
+    per_frame_cpu_ms: list[float] = field(default_factory=list)
 
     def lines(self) -> list[str]:
         out = [f"frames: {self.frames}"]
@@ -168,14 +171,15 @@ def track_to_file(
 
     n = len(rec.frames)
     t_start = time.perf_counter()
-    t_prev = t_start
+    t_prev, cpu_prev = t_start, time.process_time()
     states = iter_track(rec, pipeline, on_warning=warn)
     with atomicio.atomic_open(out_path) as f:  # under its name only when complete
         for st in bar(states, n, "track", enabled=progress):
             f.write(pose_line(st))
-            now = time.perf_counter()
+            now, cpu = time.perf_counter(), time.process_time()
             summary.per_frame_ms.append(1000 * (now - t_prev))
-            t_prev = now
+            summary.per_frame_cpu_ms.append(1000 * (cpu - cpu_prev))
+            t_prev, cpu_prev = now, cpu
             summary.frames += 1
             for b, p in st.result.bodies.items():
                 summary.frames_with[b] += p is not None

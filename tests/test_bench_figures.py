@@ -86,3 +86,26 @@ def test_share_of_coil_poses_from_two_or_more_cameras(tmp_path, rig_dict) -> Non
     assert fig.coil_cameras == [2, 1, 1, 3]
     shares = fig.to_json()["coil_fused_from_2_or_more_cameras_pct"]
     assert shares == pytest.approx({"all": 50.0, "unoccluded": 100.0 * 2 / 3})
+
+
+def test_cost_table_pairs_six_cameras_with_the_paper_rig_and_prints_the_ratio() -> None:
+    """The 3-to-6 camera cost row: each preset's times and the ratio of the medians; a run
+    without its twin gets no row (there is nothing to divide by)."""
+    from navapp.bench import BenchReport
+
+    def run(preset: str, cameras: int, ms: list[float], fusion: str = "joint") -> RunFigures:
+        fig = RunFigures(preset, "apriltag", fusion, len(ms), cameras=cameras)
+        fig.frame_ms, fig.frame_cpu_ms = ms, [2 * m for m in ms]
+        return fig
+
+    report = BenchReport(
+        [run("paper", 3, [10.0, 10.0, 12.0]), run("six", 6, [19.0, 20.0, 21.0]),
+         run("six", 6, [30.0], fusion="paper")]  # fmt: skip
+    )
+    pairs = report.cost_pairs()
+    assert [(a.preset, b.preset, b.fusion) for a, b in pairs] == [("paper", "six", "joint")]
+    row = report.cost_table().splitlines()[-1]
+    assert "| paper -> six | apriltag | joint | 3 -> 6 |" in row
+    assert row.endswith("| 2.00x / 2.00x |")
+    assert report.cost_table() in report.table()
+    assert BenchReport([run("paper", 3, [10.0])]).cost_table() == ""

@@ -278,6 +278,43 @@ PAPER_CAMERAS = (
     replace(OBLIQUE_CAMERAS[2], distance_m=0.50, azimuth_deg=-80.0, elevation_deg=20.0),
 )
 
+# Six cameras (issue 14, the cost of more cameras): the paper's three, plus one above and
+# behind each shoulder and one behind the head, 0.55-0.65 m from it, where they see the back
+# tag and a coil on the crown or the back of the head; lenses like the others', each its own.
+SIX_CAMERAS = (
+    *PAPER_CAMERAS,
+    replace(
+        OBLIQUE_CAMERAS[2],
+        name="cam3",
+        distance_m=0.60,
+        azimuth_deg=135.0,
+        elevation_deg=40.0,
+        roll_deg=-1.2,
+        principal_offset_px=(-1.9, 2.2),
+        dist=(-0.105, 0.083, -0.0005, 0.0007, -0.018),
+    ),
+    replace(
+        OBLIQUE_CAMERAS[0],
+        name="cam4",
+        distance_m=0.60,
+        azimuth_deg=-135.0,
+        elevation_deg=40.0,
+        roll_deg=0.6,
+        principal_offset_px=(2.6, -1.4),
+        dist=(-0.121, 0.097, 0.0006, -0.0009, -0.024),
+    ),
+    replace(
+        OBLIQUE_CAMERAS[1],
+        name="cam5",
+        distance_m=0.65,
+        azimuth_deg=180.0,
+        elevation_deg=30.0,
+        roll_deg=1.1,
+        principal_offset_px=(-3.1, -2.7),
+        dist=(-0.099, 0.076, 0.0010, 0.0004, -0.015),
+    ),
+)
+
 HEAD_TAGS = (
     HeadTagSpec(0, "cheek_left", (-0.60, 0.72, -0.30)),
     HeadTagSpec(1, "cheek_right", (0.60, 0.72, -0.30)),
@@ -401,6 +438,8 @@ PRESETS: dict[str, SimParams] = {
     "paper-multitag": SimParams(
         "paper-multitag", cameras=PAPER_CAMERAS, coil=MULTI_TAG_COIL, events=PAPER_EVENTS
     ),
+    # The paper's rig and motion seen by six cameras: what the cost per frame set grows by.
+    "six": SimParams("six", cameras=SIX_CAMERAS, events=PAPER_EVENTS),
     "registration": SimParams(
         "registration",
         head=REGISTRATION_HEAD,
