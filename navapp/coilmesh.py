@@ -10,12 +10,13 @@ instead of hanging on one oblique view of one small tag.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import trimesh
 
-from navapp.geometry import make_T, so3_exp
+from navapp.geometry import make_T, rotation_error_deg, so3_exp, tag_corners_tag, transform_points
 
 Array = np.ndarray
 
@@ -106,6 +107,32 @@ def _face_frame(normal: Array, up: Array) -> Array:
     return np.column_stack([np.cross(y, z), y, z])
 
 
+def _mount(
+    spec: CoilSpec, R: Array, centre: Array, plate_m: float, name: str, drop: float | None = None
+) -> list[MeshPart]:
+    """A tag's plate (``R``, ``centre``: the plate's, coil frame) and, when the plate stands
+    off a wing's top face (``drop`` above it, along -z), the wedge under it: a narrow
+    block from halfway down to the face."""
+    t = spec.mount_plate_thickness_m
+    parts = [
+        MeshPart.from_trimesh(
+            f"{name}_wedge_top", _box([plate_m, plate_m, t], make_T(R, centre)), (0.30, 0.30, 0.31)
+        )
+    ]
+    if drop is None:
+        drop = -spec.thickness_m - float(centre[2])
+    if drop > 0:
+        block_c = centre + [0.0, 0.0, 0.75 * drop]
+        block = _box([0.4 * plate_m, 0.4 * plate_m, 0.5 * drop], make_T(np.eye(3), block_c))
+        parts.append(MeshPart.from_trimesh(f"{name}_wedge", block, (0.22, 0.22, 0.22)))
+    return parts
+
+
+def _tag_offset(spec: CoilSpec) -> float:
+    """From a plate's centre to its tag's, along the plate's normal: the sticker on top."""
+    return spec.mount_plate_thickness_m / 2 + 0.0005
+
+
 def _wing_tag(spec: CoilSpec, w: WingTag) -> tuple[list[MeshPart], CoilTag]:
     """The wedge on one wing and its tag: the wedge's top rests on the wing's top face."""
     a, b = np.radians(w.outward_deg), np.radians(w.back_deg)
@@ -119,20 +146,13 @@ def _wing_tag(spec: CoilSpec, w: WingTag) -> tuple[list[MeshPart], CoilTag]:
     drop = half * (abs(R[2, 0]) + abs(R[2, 1])) + t / 2 * abs(R[2, 2])
     centre = np.array([w.x_m, w.side * w.y_m, -spec.thickness_m - drop])
     name = "wing_left" if w.side > 0 else "wing_right"
-    plate = _box([w.plate_m, w.plate_m, t], make_T(R, centre))
-    # the wedge under it: its top stays under the tilted plate (a narrow block, half as high)
-    block_c = centre + [0.0, 0.0, 0.75 * drop]
-    block = _box([0.4 * w.plate_m, 0.4 * w.plate_m, 0.5 * drop], make_T(np.eye(3), block_c))
-    parts = [
-        MeshPart.from_trimesh(f"{name}_wedge_top", plate, (0.30, 0.30, 0.31)),
-        MeshPart.from_trimesh(f"{name}_wedge", block, (0.22, 0.22, 0.22)),
-    ]
+    parts = _mount(spec, R, centre, w.plate_m, name, drop)
     side = "left (+y)" if w.side > 0 else "right (-y)"
     where = (
         f"{side} wing, on a wedge: face {w.outward_deg:g} deg outward and {w.back_deg:g} deg "
         "away from the handle; top edge away from the handle"
     )
-    return parts, CoilTag(w.id, w.size_m, make_T(R, centre + (t / 2 + 0.0005) * R[:, 2]), where)
+    return parts, CoilTag(w.id, w.size_m, make_T(R, centre + _tag_offset(spec) * R[:, 2]), where)
 
 
 def figure8_coil(spec: CoilSpec) -> tuple[list[MeshPart], tuple[CoilTag, ...]]:
@@ -185,7 +205,7 @@ def figure8_coil(spec: CoilSpec) -> tuple[list[MeshPart], tuple[CoilTag, ...]]:
         CoilTag(
             spec.tag_id,
             spec.tag_size_m,
-            make_T(R_tag, plate_centre + (t / 2 + 0.0005) * z_tag),
+            make_T(R_tag, plate_centre + _tag_offset(spec) * z_tag),
             post_where,
         )
     ]
@@ -194,3 +214,39 @@ def figure8_coil(spec: CoilSpec) -> tuple[list[MeshPart], tuple[CoilTag, ...]]:
         parts += wing_parts
         tags.append(tag)
     return parts, tuple(tags)
+
+
+# A tag this near the post tag's design pose is the post's: it needs no mount of its own.
+SAME_MOUNT_M, SAME_MOUNT_DEG = 0.002, 2.0
+PLATE_PER_TAG = 36 / 28  # a wedge's top: the tag with its white border, as on MULTI_TAG_COIL
+
+
+def tag_quad(tag_id: int, size_m: float, T_coil_tag: Array) -> MeshPart:
+    """One tag's black square as two triangles facing +z of the tag (coil frame)."""
+    corners = transform_points(T_coil_tag, tag_corners_tag(size_m))
+    mesh = trimesh.Trimesh(corners, [[0, 2, 1], [0, 3, 2]], process=False)
+    return MeshPart.from_trimesh(f"tag_{tag_id}", mesh, (0.05, 0.05, 0.05))
+
+
+def coil_for_tags(
+    tags: Sequence[tuple[int, float, Array]], spec: CoilSpec = CoilSpec()
+) -> tuple[list[MeshPart], list[MeshPart]]:
+    """The coil a rig declares: ``(parts, tag quads)`` for ``(id, size_m, T_coil_tag)`` tags.
+
+    Why from the rig and not from a ``CoilSpec``: a hand-made mount is measured
+    (``navapp calibrate layout``) and rig.json then says where each sticker really is, so
+    the 3D view draws every tag there. The body is the figure-8 coil with its post; a tag
+    away from the post's design pose gets a plate and, above a wing, a wedge under it.
+    """
+    parts, design = figure8_coil(spec)
+    post = design[0].T_coil_tag
+    quads = []
+    for tag_id, size_m, T in tags:
+        quads.append(tag_quad(tag_id, size_m, T))
+        gap_m = float(np.linalg.norm(T[:3, 3] - post[:3, 3]))
+        if gap_m <= SAME_MOUNT_M and rotation_error_deg(T[:3, :3], post[:3, :3]) <= SAME_MOUNT_DEG:
+            continue
+        R = T[:3, :3]
+        centre = T[:3, 3] - _tag_offset(spec) * R[:, 2]
+        parts += _mount(spec, R, centre, PLATE_PER_TAG * size_m, f"tag_{tag_id}_mount")
+    return parts, quads

@@ -103,7 +103,7 @@ def test_cost_table_pairs_six_cameras_with_the_paper_rig_and_prints_the_ratio() 
             run("paper", 3, [10.0, 10.0, 12.0]),
             run("six", 6, [19.0, 20.0, 21.0]),
             run("six", 6, [30.0], fusion="paper"),
-        ]  # fmt: skip
+        ]
     )
     pairs = report.cost_pairs()
     assert [(a.preset, b.preset, b.fusion) for a, b in pairs] == [("paper", "six", "joint")]

@@ -16,6 +16,7 @@ import trimesh
 import viser
 
 from navapp.clock import now_s
+from navapp.coilmesh import CoilSpec, MeshPart, coil_for_tags, figure8_coil
 from navapp.config import CameraModel, Rig
 from navapp.geometry import quat_wxyz_from_R
 from navapp.pipeline import NavState
@@ -54,6 +55,15 @@ def brain_mesh(vertices: np.ndarray, faces: np.ndarray, sulc: np.ndarray | None)
     rgba = np.column_stack([level, level * 0.93, level * 0.9, np.full_like(level, 255)])
     mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=rgba.astype(np.uint8))
     return mesh
+
+
+def rig_coil(rig: Rig) -> tuple[list[MeshPart], list[MeshPart]]:
+    """The coil's parts and tag quads as the rig declares its tags (``coilmesh.coil_for_tags``);
+    the one-tag coil's when the rig has no coil body."""
+    body = rig.bodies.get("coil")
+    if body is None:
+        return figure8_coil(CoilSpec())[0], []
+    return coil_for_tags([(t.id, t.size_m, t.T_body_tag) for t in body.tags])
 
 
 def frustum_fov(cam: CameraModel) -> tuple[float, float]:
@@ -124,9 +134,7 @@ class BodyNodes:
             "/head/stim_sigma", radius=1.0, color=STIM, opacity=0.35, visible=False, scale=0.001
         )
         self.h["/coil"] = s.add_frame("/coil", show_axes=False, visible=False)
-        from navapp.coilmesh import CoilSpec, figure8_coil
-
-        parts, _ = figure8_coil(CoilSpec())
+        parts, quads = rig_coil(self.rig)
         for p in parts:
             name = f"/coil/model/{p.name}"
             self.h[name] = s.add_mesh_simple(
@@ -136,6 +144,9 @@ class BodyNodes:
                 color=COIL_RGB,
                 opacity=COIL_OPACITY,
             )
+        for q in quads:  # where rig.json says each sticker is; green while a camera sees it
+            name = f"/coil/tags/{q.name.removeprefix('tag_')}"
+            self.h[name] = s.add_mesh_simple(name, q.vertices, q.faces, color=GREY, side="double")
         self.h["/coil/axis"] = s.add_line_segments(
             "/coil/axis",
             np.array([[[0.0, 0.0, AXIS_M[0]], [0.0, 0.0, AXIS_M[1]]]]),
@@ -252,7 +263,7 @@ class BodyNodes:
             for c in st.cameras.values():
                 seen.update(c.tags)
             for name, handle in h.items():
-                if name.startswith("/head/tags/"):
+                if name.startswith(("/head/tags/", "/coil/tags/")):
                     handle.color = GREEN if int(name.rsplit("/", 1)[1]) in seen else GREY
             for name, c in st.cameras.items():
                 col = {"tracking": GREEN, "no tags": AMBER}.get(c.state, RED)

@@ -17,7 +17,7 @@ import numpy as np
 import trimesh
 
 from navapp.anatomy import Anatomy
-from navapp.coilmesh import CoilSpec, figure8_coil
+from navapp.config import Rig
 from navapp.geometry import as_list
 from navapp.server.scene.bodies import (
     AXIS_M,
@@ -30,20 +30,22 @@ from navapp.server.scene.bodies import (
     SCALP_RGB,
     STIM,
     brain_mesh,
+    rig_coil,
 )
 
 COIL_PREFIX = "coil_"  # GLB node names of the coil's parts (coil frame)
 
 
-def scene_glb(anatomy: Anatomy) -> bytes:
+def scene_glb(anatomy: Anatomy, rig: Rig) -> bytes:
     """GLB with the nodes ``cortex`` (sulcal shading as vertex colours) and ``scalp`` (MRI
-    frame, metres) and ``coil_<part>`` (coil frame)."""
+    frame, metres) and ``coil_<part>`` (coil frame: the 3D view's coil for ``rig``, its
+    tags' mounts included)."""
     scene = trimesh.Scene()
     cortex = brain_mesh(anatomy.cortex.vertices, anatomy.cortex.faces, anatomy.cortex_sulc)
     scene.add_geometry(cortex, geom_name="cortex", node_name="cortex")
     scalp = trimesh.Trimesh(anatomy.scalp.vertices, anatomy.scalp.faces, process=False)
     scene.add_geometry(scalp, geom_name="scalp", node_name="scalp")
-    for part in figure8_coil(CoilSpec())[0]:
+    for part in rig_coil(rig)[0]:
         mesh = trimesh.Trimesh(part.vertices, part.faces, process=False)
         name = COIL_PREFIX + part.name
         scene.add_geometry(mesh, geom_name=name, node_name=name)

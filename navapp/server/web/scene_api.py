@@ -23,7 +23,8 @@ async def head_glb(request: web.Request) -> web.Response:
     made = cache.get("made")
     if made is None or made[0] is not anatomy:  # concurrent first requests share one export
         loop = asyncio.get_running_loop()
-        made = cache["made"] = (anatomy, loop.run_in_executor(app.request_pool, scene_glb, anatomy))
+        job = loop.run_in_executor(app.request_pool, scene_glb, anatomy, app.rig)
+        made = cache["made"] = (anatomy, job)
     data = await asyncio.shield(made[1])
     return web.Response(body=data, content_type="model/gltf-binary")
 
