@@ -195,34 +195,46 @@ def distort_normalized_with_jacobian(xy: Array, dist: Array) -> tuple[Array, Arr
 
 
 def _lens_polynomial(xy: Array, dist: Array, with_jacobian: bool) -> tuple[Array, Array | None]:
-    """The one copy of OpenCV's radial, tangential and thin-prism polynomial."""
+    """The one copy of OpenCV's radial, tangential and thin-prism polynomial.
+
+    Absent coefficients are zeros read as scalars, not a padded copy of ``dist``, and the
+    outputs are filled in place: the trackers call this some fifty times a frame set on a
+    few points each, where numpy's per-call overhead is most of the cost.
+    """
     d = np.asarray(dist, dtype=float)
     if d.ndim == 2 and d.shape[1] == 1:
         d = d.ravel()  # OpenCV's column vector (calibrateCamera), one lens
-    if d.shape[-1:] != (LENS_COEFFICIENTS,):
-        padded = np.zeros(d.shape[:-1] + (LENS_COEFFICIENTS,))
-        padded[..., : d.shape[-1]] = d
-        d = padded
-    if d[..., 12:].any():
+    k = d.shape[-1] if d.ndim else 0
+    if k > LENS_COEFFICIENTS:
+        raise ValueError(f"at most {LENS_COEFFICIENTS} lens coefficients, got {k}")
+
+    def coef(i: int) -> Array | float:
+        return d[..., i] if i < k else 0.0
+
+    if k > 12 and d[..., 12:].any():
         raise ValueError("tilted sensor model (tauX, tauY) is not supported")
-    k1, k2, p1, p2, k3 = (d[..., i] for i in range(5))
-    rational, prism = bool(d[..., 5:8].any()), bool(d[..., 8:12].any())
+    k1, k2, p1, p2, k3 = (coef(i) for i in range(5))
+    rational = k > 5 and bool(d[..., 5:8].any())
+    prism = k > 8 and bool(d[..., 8:12].any())
     x = xy[..., 0]
     y = xy[..., 1]
     r2 = x * x + y * y
     radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
     if rational:  # k4 k5 k6: the denominator of OpenCV's rational model
-        k4, k5, k6 = (d[..., i] for i in range(5, 8))
+        k4, k5, k6 = (coef(i) for i in range(5, 8))
         den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
         radial = radial / den
     xy2 = 2 * x * y
     xd = x * radial + p1 * xy2 + p2 * (r2 + 2 * x * x)
     yd = y * radial + p1 * (r2 + 2 * y * y) + p2 * xy2
     if prism:
-        s1, s2, s3, s4 = (d[..., i] for i in range(8, 12))
+        s1, s2, s3, s4 = (coef(i) for i in range(8, 12))
         xd = xd + r2 * (s1 + s2 * r2)
         yd = yd + r2 * (s3 + s4 * r2)
-    xyd = np.stack([xd, yd], axis=-1)
+    shape = np.broadcast_shapes(np.shape(xd), np.shape(yd))
+    xyd = np.empty((*shape, 2))
+    xyd[..., 0] = xd
+    xyd[..., 1] = yd
     if not with_jacobian:
         return xyd, None
     g = k1 + r2 * (2 * k2 + 3 * k3 * r2)  # d radial / d r2
@@ -235,9 +247,9 @@ def _lens_polynomial(xy: Array, dist: Array, with_jacobian: bool) -> tuple[Array
     if prism:
         gx, gy = 2 * (s1 + 2 * s2 * r2), 2 * (s3 + 2 * s4 * r2)
         a, b, c, e = a + x * gx, b + y * gx, c + x * gy, e + y * gy
-    J = np.stack(
-        [np.stack(np.broadcast_arrays(a, b), -1), np.stack(np.broadcast_arrays(c, e), -1)], -2
-    )
+    shape = np.broadcast_shapes(*(np.shape(v) for v in (a, b, c, e)))
+    J = np.empty((*shape, 2, 2))
+    J[..., 0, 0], J[..., 0, 1], J[..., 1, 0], J[..., 1, 1] = a, b, c, e
     return xyd, J
 
 
