@@ -31,10 +31,25 @@ from navapp.config import Rig
 from navapp.frames import CameraFrame, FrameSet
 
 
+def _yield_to_everything() -> None:
+    """Run this process only when the CPU is otherwise idle (before it starts threads,
+    which inherit it): Linux's SCHED_IDLE, else the lowest nice.
+
+    Why not nice alone: a niced renderer still takes its share of a busy machine (on two
+    cores with a software-rendering browser, 36 % of one), and tracking, woken every
+    33 ms, then waits behind it and drops frame sets; a SCHED_IDLE one gives way at once.
+    """
+    if hasattr(os, "sched_setscheduler") and hasattr(os, "SCHED_IDLE"):
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+            return
+    with contextlib.suppress(OSError):
+        os.nice(19)
+
+
 def _render_clip(out: BinaryIO, preset: str, seed: int, scale: float, frames: int, q: int) -> None:
     """Child process: render ``frames`` frame sets, write them as pickled JPEG bytes."""
-    with contextlib.suppress(OSError):
-        os.nice(10)
+    _yield_to_everything()
     from navapp.sim import SimScene
 
     scene = SimScene(preset, seed, image_scale=scale)
