@@ -1,8 +1,8 @@
 """The simulated rig as a live frame source at 30 frames per second on a 2-core machine.
 
 Why a loop: the simulator needs 0.1-0.4 s per frame set, far from 30 fps. A child
-process (on idle CPU only, so tracking keeps its cores) renders a short clip once, as JPEG bytes like
-an MJPG webcam delivers; meanwhile, and forever after, the source plays what exists as a
+process (on idle CPU only, so tracking keeps its cores) renders a short clip once, as JPEG
+bytes like an MJPG webcam delivers; meanwhile, and forever after, the source plays what exists as a
 palindrome (forwards, then backwards), so motion never jumps and tracking runs at the full
 rate from the first frame. Once the clip is complete the renderer exits and the demo costs
 only tracking. Each frame set is stamped with the session clock when it is released,
