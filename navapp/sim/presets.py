@@ -281,38 +281,25 @@ PAPER_CAMERAS = (
 # Six cameras (issue 14, the cost of more cameras): the paper's three, plus one above and
 # behind each shoulder and one behind the head, 0.55-0.65 m from it, where they see the back
 # tag and a coil on the crown or the back of the head; lenses like the others', each its own.
-SIX_CAMERAS = (
-    *PAPER_CAMERAS,
+_ADDED_CAMERAS = (
+    # name, lens and sensor of, distance m, azimuth deg, elevation deg, roll deg,
+    # principal point offset px, distortion k1 k2 p1 p2 k3
+    ("cam3", 2, 0.60, 135.0, 40.0, -1.2, (-1.9, 2.2), (-0.105, 0.083, -0.0005, 0.0007, -0.018)),
+    ("cam4", 0, 0.60, -135.0, 40.0, 0.6, (2.6, -1.4), (-0.121, 0.097, 0.0006, -0.0009, -0.024)),
+    ("cam5", 1, 0.65, 180.0, 30.0, 1.1, (-3.1, -2.7), (-0.099, 0.076, 0.0010, 0.0004, -0.015)),
+)
+SIX_CAMERAS = PAPER_CAMERAS + tuple(
     replace(
-        OBLIQUE_CAMERAS[2],
-        name="cam3",
-        distance_m=0.60,
-        azimuth_deg=135.0,
-        elevation_deg=40.0,
-        roll_deg=-1.2,
-        principal_offset_px=(-1.9, 2.2),
-        dist=(-0.105, 0.083, -0.0005, 0.0007, -0.018),
-    ),
-    replace(
-        OBLIQUE_CAMERAS[0],
-        name="cam4",
-        distance_m=0.60,
-        azimuth_deg=-135.0,
-        elevation_deg=40.0,
-        roll_deg=0.6,
-        principal_offset_px=(2.6, -1.4),
-        dist=(-0.121, 0.097, 0.0006, -0.0009, -0.024),
-    ),
-    replace(
-        OBLIQUE_CAMERAS[1],
-        name="cam5",
-        distance_m=0.65,
-        azimuth_deg=180.0,
-        elevation_deg=30.0,
-        roll_deg=1.1,
-        principal_offset_px=(-3.1, -2.7),
-        dist=(-0.099, 0.076, 0.0010, 0.0004, -0.015),
-    ),
+        OBLIQUE_CAMERAS[like],
+        name=name,
+        distance_m=distance,
+        azimuth_deg=azimuth,
+        elevation_deg=elevation,
+        roll_deg=roll,
+        principal_offset_px=offset,
+        dist=dist,
+    )
+    for name, like, distance, azimuth, elevation, roll, offset, dist in _ADDED_CAMERAS
 )
 
 HEAD_TAGS = (
