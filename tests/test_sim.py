@@ -4,6 +4,7 @@ occlusion truth matches the pixels, and the recording reads back."""
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import replace
 
 import cv2
@@ -392,3 +393,21 @@ def test_template_scalp_is_a_drop_in_head(apriltag):
                 n_full += 1
                 assert i in found, (cam, i)
     assert n_full >= 4
+
+
+@pytest.mark.slow  # a subprocess that renders
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="Linux scheduling policy")
+def test_demo_clip_renderer_runs_only_on_idle_cpu():
+    """The live demo's renderer child must never delay tracking: SCHED_IDLE, every thread."""
+    from navapp.sim.live_source import SimLoopSource
+
+    source = SimLoopSource("paper", 1, image_scale=0.25, loop_s=20.0)  # still rendering
+    source.start()
+    try:
+        assert source.wait_frames(1, 120), source.render_error
+        pid = source._proc.pid
+        threads = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+        assert len(threads) > 1  # the scene renders its cameras in threads of its own
+        assert {os.sched_getscheduler(t) for t in threads} == {os.SCHED_IDLE}
+    finally:
+        source.close()

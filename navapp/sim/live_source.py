@@ -22,6 +22,7 @@ import subprocess
 import sys
 import threading
 from collections.abc import AsyncIterator
+from pathlib import Path
 from typing import BinaryIO
 
 import cv2
@@ -32,8 +33,9 @@ from navapp.frames import CameraFrame, FrameSet
 
 
 def _yield_to_everything() -> None:
-    """Run this process only when the CPU is otherwise idle (before it starts threads,
-    which inherit it): Linux's SCHED_IDLE, else the lowest nice.
+    """Run this process only when the CPU is otherwise idle: Linux's SCHED_IDLE for every
+    thread it has (the maths libraries start theirs on import) and, inherited, every
+    thread it starts; elsewhere the lowest nice.
 
     Why not nice alone: a niced renderer still takes its share of a busy machine (on two
     cores with a software-rendering browser, 36 % of one), and tracking, woken every
@@ -41,7 +43,9 @@ def _yield_to_everything() -> None:
     """
     if hasattr(os, "sched_setscheduler") and hasattr(os, "SCHED_IDLE"):
         with contextlib.suppress(OSError):
-            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+            tasks = Path("/proc/self/task")
+            for tid in [int(t.name) for t in tasks.iterdir()] if tasks.is_dir() else [0]:
+                os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
             return
     with contextlib.suppress(OSError):
         os.nice(19)
