@@ -218,6 +218,7 @@ def figure8_coil(spec: CoilSpec) -> tuple[list[MeshPart], tuple[CoilTag, ...]]:
 
 # A tag this near the post tag's design pose is the post's: it needs no mount of its own.
 SAME_MOUNT_M, SAME_MOUNT_DEG = 0.002, 2.0
+POST_PARTS = ("mount_plate", "mount_post")  # figure8_coil's parts that carry the post tag
 PLATE_PER_TAG = 36 / 28  # a wedge's top: the tag with its white border, as on MULTI_TAG_COIL
 
 
@@ -235,18 +236,22 @@ def coil_for_tags(
 
     Why from the rig and not from a ``CoilSpec``: a hand-made mount is measured
     (``navapp calibrate layout``) and rig.json then says where each sticker really is, so
-    the 3D view draws every tag there. The body is the figure-8 coil with its post; a tag
-    away from the post's design pose gets a plate and, above a wing, a wedge under it.
+    the 3D view draws every tag there. The body is the figure-8 coil, with its post when a
+    tag sits on the post's plate; a tag away from it gets a plate of its own and, above a
+    wing, a wedge under it.
     """
-    parts, design = figure8_coil(spec)
+    body, design = figure8_coil(spec)
     post = design[0].T_coil_tag
-    quads = []
+    quads, mounts, on_post = [], [], False
     for tag_id, size_m, T in tags:
         quads.append(tag_quad(tag_id, size_m, T))
         gap_m = float(np.linalg.norm(T[:3, 3] - post[:3, 3]))
         if gap_m <= SAME_MOUNT_M and rotation_error_deg(T[:3, :3], post[:3, :3]) <= SAME_MOUNT_DEG:
+            on_post = True
             continue
         R = T[:3, :3]
         centre = T[:3, 3] - _tag_offset(spec) * R[:, 2]
-        parts += _mount(spec, R, centre, PLATE_PER_TAG * size_m, f"tag_{tag_id}_mount")
-    return parts, quads
+        mounts += _mount(spec, R, centre, PLATE_PER_TAG * size_m, f"tag_{tag_id}_mount")
+    if not on_post:  # no tag on the post (a coil frame recalibrated, another mount): no post
+        body = [p for p in body if p.name not in POST_PARTS]
+    return body + mounts, quads

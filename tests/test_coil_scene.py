@@ -53,6 +53,17 @@ def test_a_rig_with_the_post_tag_alone_draws_the_one_tag_coil() -> None:
     assert len(quads) == 1
 
 
+def test_a_tag_off_the_post_gets_its_own_plate_and_no_empty_post_is_drawn() -> None:
+    """A coil frame that ``calibrate coil-centre`` moved puts the tag 10 mm from the post's
+    design pose: the tag is drawn on a plate of its own, and the post without its tag goes."""
+    _, design = figure8_coil(CoilSpec())
+    T = make_T(np.eye(3), [0.0, 0.0, 0.010]) @ design[0].T_coil_tag
+    drawn, quads = coil_for_tags([(4, 0.030, T)])
+    names = {p.name for p in drawn}
+    assert "tag_4_mount_wedge_top" in names and not names & {"mount_plate", "mount_post"}
+    np.testing.assert_allclose(quads[0].vertices, transform_points(T, tag_corners_tag(0.030)))
+
+
 def test_the_3d_view_draws_the_rigs_wing_tags() -> None:
     """``BodyNodes`` on a real viser server with the ``paper-multitag`` rig: a node per
     coil tag, its quad at the rig's ``T_body_tag``, coloured like the head tags."""
