@@ -1,8 +1,8 @@
 """The simulated rig as a live frame source at 30 frames per second on a 2-core machine.
 
 Why a loop: the simulator needs 0.1-0.4 s per frame set, far from 30 fps. A child
-process (niced, so tracking keeps its core) renders a short clip once, as JPEG bytes like
-an MJPG webcam delivers; meanwhile, and forever after, the source plays what exists as a
+process (on idle CPU only, so tracking keeps its cores) renders a short clip once, as JPEG
+bytes like an MJPG webcam delivers; meanwhile, and forever after, the source plays what exists as a
 palindrome (forwards, then backwards), so motion never jumps and tracking runs at the full
 rate from the first frame. Once the clip is complete the renderer exits and the demo costs
 only tracking. Each frame set is stamped with the session clock when it is released,
@@ -22,6 +22,7 @@ import subprocess
 import sys
 import threading
 from collections.abc import AsyncIterator
+from pathlib import Path
 from typing import BinaryIO
 
 import cv2
@@ -31,10 +32,28 @@ from navapp.config import Rig
 from navapp.frames import CameraFrame, FrameSet
 
 
+def _yield_to_everything() -> None:
+    """Run this process only when the CPU is otherwise idle: Linux's SCHED_IDLE for every
+    thread it has (the maths libraries start theirs on import) and, inherited, every
+    thread it starts; elsewhere the lowest nice.
+
+    Why not nice alone: a niced renderer still takes its share of a busy machine (on two
+    cores with a software-rendering browser, 36 % of one), and tracking, woken every
+    33 ms, then waits behind it and drops frame sets; a SCHED_IDLE one gives way at once.
+    """
+    if hasattr(os, "sched_setscheduler") and hasattr(os, "SCHED_IDLE"):
+        with contextlib.suppress(OSError):
+            tasks = Path("/proc/self/task")
+            for tid in [int(t.name) for t in tasks.iterdir()] if tasks.is_dir() else [0]:
+                os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
+            return
+    with contextlib.suppress(OSError):
+        os.nice(19)
+
+
 def _render_clip(out: BinaryIO, preset: str, seed: int, scale: float, frames: int, q: int) -> None:
     """Child process: render ``frames`` frame sets, write them as pickled JPEG bytes."""
-    with contextlib.suppress(OSError):
-        os.nice(10)
+    _yield_to_everything()
     from navapp.sim import SimScene
 
     scene = SimScene(preset, seed, image_scale=scale)
