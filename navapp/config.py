@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -23,6 +24,13 @@ SUPPORTED_FAMILIES = ("tag36h11",)
 DIST_LENGTHS = (0, 4, 5, 8, 12, 14)
 ORTHONORMAL_TOL = 1e-14  # |R R^T - I| below which a rotation is taken as exact
 MAX_ROW_TIME_S = 1e-3  # a 1080-row readout of over a second is no webcam: a unit mistake
+# A handheld (browser device) carrying tags that the fixed cameras see: the body ``device``
+# serves any one device, ``device:<name>`` the device of that name (several handhelds).
+DEVICE_BODY = "device"
+DEVICE_NAME_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")  # a browser device's name
+# rig.json's optional ``device_offsets``: per device body, ``T_devicebody_cam`` (where the
+# device's camera sits in its tag body), when known instead of learned
+DEVICE_OFFSETS_KEY = "device_offsets"
 
 
 class RigError(UserError):
@@ -90,6 +98,19 @@ class Rig:
     def tag_index(self) -> dict[int, tuple[str, TagSpec]]:
         """Tag id -> (body name, tag spec)."""
         return {t.id: (b.name, t) for b in self.bodies.values() for t in b.tags}
+
+    def device_body(self, device: str) -> str | None:
+        """The body that carries ``device``'s tags: ``device:<device>``, else ``device``,
+        else None (the device is tracked from its own view only)."""
+        for name in (f"{DEVICE_BODY}:{device}", DEVICE_BODY):
+            if name in self.bodies:
+                return name
+        return None
+
+    def device_offset(self, body: str) -> np.ndarray | None:
+        """``T_devicebody_cam`` given for a device body in rig.json, or None (learned)."""
+        T = self.extra.get(DEVICE_OFFSETS_KEY, {}).get(body)
+        return None if T is None else np.array(T, float)
 
     def with_camera_poses(self, T_world_cam: dict[str, np.ndarray]) -> Rig:
         cams = tuple(c.with_pose(T_world_cam.get(c.name, c.T_world_cam)) for c in self.cameras)
@@ -214,8 +235,36 @@ def rig_from_dict(data: Any, source: str = "rig.json") -> Rig:
             T_bt = _rigid(_require(t, "T_body_tag", list, tw), f"{tw}.T_body_tag")
             tags.append(TagSpec(tid, float(size), T_bt))
         bodies[bname] = BodySpec(bname, tuple(tags))
+        _check_device_body_name(bname, w)
     extra = {k: v for k, v in data.items() if k not in ("tag_family", "cameras", "bodies")}
+    if DEVICE_OFFSETS_KEY in extra:
+        _check_device_offsets(extra[DEVICE_OFFSETS_KEY], bodies, f"{source}: {DEVICE_OFFSETS_KEY}")
     return Rig(family, tuple(cameras), bodies, extra)
+
+
+def is_device_body(name: str) -> bool:
+    """``device`` or ``device:<name>``: a handheld's tags, not part of head/coil navigation."""
+    return name == DEVICE_BODY or name.startswith(DEVICE_BODY + ":")
+
+
+def _check_device_body_name(name: str, where: str) -> None:
+    if not is_device_body(name):
+        return
+    device = name[len(DEVICE_BODY) + 1 :]
+    if name != DEVICE_BODY and not DEVICE_NAME_RE.match(device):
+        raise RigError(
+            f"{where}: a device body is 'device' or 'device:<name>' with a device name of "
+            f"1-32 letters, digits, '-' or '_', got {name!r}"
+        )
+
+
+def _check_device_offsets(value: Any, bodies: dict[str, BodySpec], where: str) -> None:
+    if not isinstance(value, dict):
+        raise RigError(f"{where}: expected an object of device body -> T_devicebody_cam")
+    for body, T in value.items():
+        if body not in bodies or not is_device_body(body):
+            raise RigError(f"{where}.{body}: no device body {body!r} in bodies")
+        _rigid(T, f"{where}.{body}")
 
 
 def load_rig(path: str | Path) -> Rig:

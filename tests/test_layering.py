@@ -46,6 +46,7 @@ CORE = (
     "navapp.pipeline",
     "navapp.poses_jsonl",
     "navapp.pose_history",
+    "navapp.device_pose",
     "navapp.motor",
     "navapp.motormap",
 )

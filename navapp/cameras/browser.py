@@ -34,14 +34,14 @@ import simplejpeg
 
 from navapp.calibration.intrinsics import CameraIntrinsics, load_intrinsics
 from navapp.clock import now_s
-from navapp.config import CameraModel
+from navapp.config import DEVICE_NAME_RE, CameraModel
 from navapp.errors import UserError
 from navapp.frames import CameraFrame
 
 DEFAULT_HFOV_DEG = 65.0
 MAX_SIDE_PX = 4096
 MAX_DEVICES = 8
-NAME_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
+NAME_RE = DEVICE_NAME_RE  # rig.json names a device body after it (device:<name>)
 PAGE_RE = re.compile(r"^[A-Za-z0-9_-]{1,40}$")
 # A device name that sent a frame this recently (s) belongs to the page that set it up: a
 # second tablet opened with the same name is refused rather than silently sharing it (its

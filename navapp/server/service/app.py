@@ -306,6 +306,8 @@ class NavApp:
                 )
             )
             self.states.publish(state)
+            if self.devices is not None:  # the handhelds' tag bodies, as the rig saw them
+                self.devices.remember(state)
             if self.recorder is not None:
                 self.recorder.offer_state(state)  # its poses.jsonl line; never blocks
 

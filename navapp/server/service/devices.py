@@ -13,6 +13,11 @@ The answer also carries what the device page needs to draw the 3D scene on that 
 frame itself (docs/design.md, *The device page*): the intrinsics the pose was fitted with
 and the coil and stimulation point in the head frame (``device_scene``).
 
+When rig.json has a ``device`` body (tags on the handheld that the fixed cameras see),
+the rig gives the device's pose too, and the two are fused (``service/device_rig.py``,
+``navapp/device_pose.py``): the overlay goes on while the device's own view of the head
+tags is lost. The answer says which source the pose came from (``source``).
+
 Device frames never enter the fixed rig's fusion (their pose comes from the head, so
 their head views would be counted twice) and are tracked on their own worker thread:
 a slow or flooding device cannot delay the fixed cameras' tracking. A frame that arrives
@@ -36,11 +41,13 @@ import simplejpeg
 from navapp.calibration.intrinsics import CameraIntrinsics
 from navapp.cameras.browser import BrowserCameras, DeviceBusyError, DeviceCamera, UploadError
 from navapp.clock import now_s
-from navapp.config import Rig
+from navapp.config import Rig, is_device_body
+from navapp.device_pose import PoseEstimate
 from navapp.frames import CameraFrame, FrameError
 from navapp.geometry import as_list, inv_T, project_points
 from navapp.pipeline import NavState
 from navapp.server.service.device_calibration import DeviceCalibrations
+from navapp.server.service.device_rig import DeviceRigLink, RigPoses
 from navapp.server.service.views import (
     BRAIN_ALPHA,
     STIM_BGR,
@@ -127,6 +134,7 @@ class DeviceView:
     brain_ms: float | None = None
     camera: DeviceCamera | None = None  # the intrinsics the pose was fitted with
     scene: dict = field(default_factory=dict)  # device_scene of the same state
+    source: str = "own"  # of T_cam_head: "own", "rig", "fused" or "none" (device_pose.fuse)
 
     def to_json(self) -> dict:
         cam = self.camera
@@ -136,6 +144,7 @@ class DeviceView:
             "frame": self.index,
             "timestamp_s": self.timestamp_s,
             "tracked": self.T_cam_head is not None,
+            "source": self.source,
             "T_cam_head": as_list(self.T_cam_head),
             "T_world_cam": as_list(self.T_world_cam),
             "T_cam_coil": as_list(self.T_cam_coil),
@@ -155,13 +164,22 @@ class DeviceView:
 class DeviceTracker:
     """The tracker of one device: a one-camera rig with the camera at the world origin."""
 
-    def __init__(self, dev: DeviceCamera, rig: Rig, brain: BrainOverlay | None = None) -> None:
+    def __init__(
+        self,
+        dev: DeviceCamera,
+        rig: Rig,
+        brain: BrainOverlay | None = None,
+        link: DeviceRigLink | None = None,
+    ) -> None:
         self.dev = dev
         self.brain = brain
+        self.link = link
         cam = dev.model.with_pose(np.eye(4))
         # Full frames, no windows around the last pose: a hand moves the device far between
         # its frames (a few a second), so windows predicted from the last pose miss tags.
-        self.tracker = Tracker(Rig(rig.tag_family, (cam,), dict(rig.bodies)), use_roi=False)
+        # The handhelds' own tags are the rig's to see, not the device's.
+        bodies = {k: b for k, b in rig.bodies.items() if not is_device_body(k)}
+        self.tracker = Tracker(Rig(rig.tag_family, (cam,), bodies), use_roi=False)
         self.index = 0
 
     def step(self, frame: CameraFrame, st: NavState | None) -> DeviceView:
@@ -173,8 +191,8 @@ class DeviceTracker:
             raise UploadError(str(e)) from None
         name = self.dev.name
         res = self.tracker.process({name: gray}, self.index, frame.timestamp_s)
-        T_cam_head = res.T_world("head")
         head = res.bodies.get("head")
+        T_cam_head, source = self._pose(head, frame.timestamp_s)
         T_world_cam = None
         if T_cam_head is not None and st is not None and st.T_world_head is not None:
             T_world_cam = st.T_world_head @ inv_T(T_cam_head)
@@ -206,9 +224,19 @@ class DeviceTracker:
             brain_ms,
             self.dev,
             device_scene(st),
+            source,
         )
         self.index += 1
         return view
+
+    def _pose(self, head: Any, t_s: float) -> tuple[np.ndarray | None, str]:
+        """``T_cam_head`` from the device's own view of the head, the rig's view of the
+        device's tag body, or both fused, with its source."""
+        own = None if head is None else PoseEstimate(head.T_world_body, head.cov)
+        if self.link is None:
+            return (None, "none") if own is None else (own.T, "own")
+        pose, source = self.link.pose(own, t_s)
+        return (None if pose is None else pose.T), source
 
 
 def annotate_device(view: DeviceView) -> np.ndarray:
@@ -246,6 +274,7 @@ class DeviceHub:
         self._busy: set[str] = set()
         self._answered: dict[str, deque[float]] = {}  # session-clock times of answers
         self._brain: BrainOverlay | None = None
+        self.rig_poses = RigPoses(app.rig)  # the rig's view of the device bodies
         # One thread for every device: each tracker's detector is only ever used by it.
         self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="navapp-device")
         self.calibration = DeviceCalibrations(self)  # from their pages (device_calibration.py)
@@ -258,17 +287,23 @@ class DeviceHub:
         self.calibration.registered(name, width, height)
         if self._brain is None:  # decimated once (~0.1 s), shared by every device
             self._brain = BrainOverlay.from_anatomy(self.app.anatomy)
-        self.trackers[name] = DeviceTracker(dev, self.app.rig, self._brain)
+        self.trackers[name] = self._tracker(dev)
         self.latest.pop(name, None)
         self._answered[name] = deque(maxlen=FPS_WINDOW)
         return dev
+
+    def _tracker(self, dev: DeviceCamera) -> DeviceTracker:
+        """A device's tracker with a fresh link to the rig: new intrinsics or a new frame
+        size (a rotation) move the camera in its tag body, so the offset is learned anew."""
+        link = DeviceRigLink(self.rig_poses, self.app.rig, dev.name)
+        return DeviceTracker(dev, self.app.rig, self._brain, link)
 
     def use_calibration(self, name: str, cal: CameraIntrinsics, path: str) -> DeviceCamera:
         """Track ``name`` with calibrated intrinsics from its next frame on: a new tracker."""
         dev = self.cameras.remember(name, cal, path)
         if dev is None:
             raise UploadError(f"device {name!r} is not set up at {cal.width}x{cal.height}")
-        self.trackers[name] = DeviceTracker(dev, self.app.rig, self._brain)
+        self.trackers[name] = self._tracker(dev)
         self.latest.pop(name, None)
         return dev
 
@@ -299,6 +334,7 @@ class DeviceHub:
         for name, d in out.items():
             v = self.latest.get(name)
             d["tracked"] = v is not None and v.T_cam_head is not None
+            d.update(self._rig_status(name, v))
             d["tags"] = [] if v is None else list(v.tags)
             d["residual_px"] = None if v is None else v.residual_px
             d["reprojection_px"] = d["residual_px"]
@@ -306,6 +342,19 @@ class DeviceHub:
             d["fps"] = self.fps(name)
             d["calibrating"] = name in self.calibration.steps
         return out
+
+    def remember(self, st: NavState) -> None:
+        """A tracked frame set of the fixed rig (the app's loop): its device bodies."""
+        self.rig_poses.remember(st)
+
+    def _rig_status(self, name: str, v: DeviceView | None) -> dict:
+        """``source`` of the latest pose and ``rig_offset`` (None without a device body)."""
+        tracker = self.trackers.get(name)
+        link = None if tracker is None else tracker.link
+        return {
+            "source": "none" if v is None else v.source,
+            "rig_offset": None if link is None else link.status(),
+        }
 
     def fps(self, name: str) -> float:
         """Tracked frames answered per second over the last ``FPS_WINDOW``; 0 when idle."""
