@@ -48,6 +48,7 @@ from navapp.printkit import (
     PrintError,
     parse_ids,
     print_coil_kit,
+    print_device_kit,
     print_tags,
 )
 from navapp.recording import Recording
@@ -287,6 +288,15 @@ COIL_KITS = {"single": CoilSpec(), "multi": MULTI_TAG_COIL}
 
 def _cmd_print_tags(args: argparse.Namespace) -> int:
     how = "vector PDF" if Path(args.out).suffix.lower() == ".pdf" else f"{args.dpi:g} dpi"
+    if args.device:
+        if args.ids or args.size_mm or args.coil:
+            raise PrintError("--device prints the rig's device tags: drop --ids/--size-mm/--coil")
+        paths = print_device_kit(load_rig(args.device), args.out, dpi=args.dpi, page=args.page)
+        print(
+            f"wrote {', '.join(map(str, paths))}: the handheld's kit from {args.device} ({how}); "
+            "print at 100 % and check the 100 mm bar"
+        )
+        return 0
     if args.coil:
         if args.ids or args.size_mm:
             raise PrintError("--coil prints the coil's own tags and sizes: drop --ids/--size-mm")
@@ -297,7 +307,9 @@ def _cmd_print_tags(args: argparse.Namespace) -> int:
         )
         return 0
     if not args.ids or args.size_mm is None:
-        raise PrintError("print-tags: give --ids and --size-mm, or --coil single|multi")
+        raise PrintError(
+            "print-tags: give --ids and --size-mm, or --coil single|multi, or --device rig.json"
+        )
     ids = parse_ids(args.ids)
     paths = print_tags(
         ids, args.size_mm * 1e-3, args.out, dpi=args.dpi, page=args.page, labels=not args.no_labels
@@ -634,6 +646,12 @@ def add_print_parser(subparsers: argparse._SubParsersAction) -> None:
         choices=tuple(COIL_KITS),
         help="instead of --ids/--size-mm: the coil's kit, each tag at its size beside where it "
         "goes (multi: the post tag and one on each wing)",
+    )
+    t.add_argument(
+        "--device",
+        metavar="RIG",
+        help="instead of --ids/--size-mm: the handheld's tags of this rig.json (its 'device' "
+        "or 'device:<name>' bodies), each at its size with where it goes",
     )
     t.add_argument("--out", required=True, help=".pdf (vector) or .png")
     t.add_argument("--dpi", type=float, default=DEFAULT_DPI, help="PNG resolution")

@@ -25,6 +25,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from navapp.geometry import inv_T, skew, so3_exp, so3_log
 from navapp.pose_history import around, fraction, interpolate_T
@@ -183,7 +184,7 @@ def robust_mean_pose(Ts: np.ndarray, iters: int = 8) -> RigOffset:
     T = _medoid(Ts)
     keep = np.ones(n, bool)
     for _ in range(iters):
-        d = np.array([right_log(T, Ti) for Ti in Ts])  # (n, 6) [w, v], pose frame
+        d = _right_logs(T, Ts)  # (n, 6) [w, v], pose frame
         r = _scaled_distance(d)
         w = np.where(r <= 1.0, 1.0, 1.0 / np.maximum(r, 1e-12))  # Huber at one robust sigma
         keep = r <= OUTLIER_SIGMAS
@@ -192,18 +193,23 @@ def robust_mean_pose(Ts: np.ndarray, iters: int = 8) -> RigOffset:
         T = right_perturb(T, step)
         if np.linalg.norm(step) < 1e-10:
             break
-    d = np.array([right_log(T, Ti) for Ti in Ts])[keep]
+    d = _right_logs(T, Ts)[keep]
     m = len(d)
     cov = d.T @ d / max(m - 1, 1) / min(m, OFFSET_INDEPENDENT_FRAMES)
     # Scale floors on the diagonal: a stream with no spread is not known to 0 mm.
     cov += np.diag([MIN_SPREAD_RAD**2] * 3 + [MIN_SPREAD_M**2] * 3) / OFFSET_INDEPENDENT_FRAMES
     # The camera's position spread, in the body frame (the pose's translation).
-    p = np.array([Ti[:3, 3] for Ti in Ts[keep]])
+    p = Ts[keep][:, :3, 3]
     spread_mm = 1000.0 * float(np.sqrt(np.mean(np.sum((p - T[:3, 3]) ** 2, axis=1))))
-    ang = [np.linalg.norm(so3_log(T[:3, :3].T @ Ti[:3, :3])) for Ti in Ts[keep]]
-    spread_deg = float(np.degrees(np.sqrt(np.mean(np.square(ang)))))
+    spread_deg = float(np.degrees(np.sqrt(np.mean(np.sum(d[:, :3] ** 2, axis=1)))))
     T[:3, :3] = so3_exp(so3_log(T[:3, :3]))  # exactly a rotation after the steps
     return RigOffset(T, cov, m, spread_mm, spread_deg, int(n - m))
+
+
+def _right_logs(T: np.ndarray, Ts: np.ndarray) -> np.ndarray:
+    """``right_log(T, Ts[i])`` of every pose at once, (n, 6)."""
+    D = inv_T(T)[None] @ Ts
+    return np.concatenate([Rotation.from_matrix(D[:, :3, :3]).as_rotvec(), D[:, :3, 3]], axis=1)
 
 
 def _scaled_distance(d: np.ndarray) -> np.ndarray:

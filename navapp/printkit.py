@@ -8,7 +8,8 @@ rasterised at a stated DPI that is written into the file (``pHYs`` chunk). Cell 
 are snapped to whole pixels relative to each block's origin, so a black square of
 ``s`` metres is ``round(s * dpi / 0.0254)`` pixels wide: within half a pixel of true.
 
-A body's kit (``navapp print-tags --coil multi``) puts each of its tags at its own size
+A body's kit (``navapp print-tags --coil multi``, ``--device rig.json``: the handhelds'
+tags) puts each of its tags at its own size
 beside where it goes: with several tags on one body, a sticker on the wrong mount is a
 wrong layout, not a wrong id.
 
@@ -31,6 +32,7 @@ import numpy as np
 
 from navapp import atomicio
 from navapp.coilmesh import CoilSpec, figure8_coil
+from navapp.config import Rig, is_device_body
 from navapp.errors import UserError
 
 INCH_M = 0.0254
@@ -299,6 +301,44 @@ def print_coil_kit(
     kit = coil_kit(spec)
     ids = ",".join(str(t.id) for t in kit)
     title = f"navapp coil kit: tag36h11 ids {ids}, each on its own mount"
+    return write_pages(kit_sheet(title, kit, page=page), out, dpi=dpi, title=title)
+
+
+def device_kit(rig: Rig) -> list[PlacedTag]:
+    """The handhelds' tags (rig.json's ``device`` bodies) with where each goes, in the
+    device body's frame."""
+    out = []
+    for body in rig.bodies.values():
+        if not is_device_body(body.name):
+            continue
+        for t in body.tags:
+            c_mm = 1000.0 * t.T_body_tag[:3, 3]
+            n = t.T_body_tag[:3, 2]
+            out.append(
+                PlacedTag(
+                    t.id,
+                    t.size_m,
+                    (
+                        f"on the handheld of body '{body.name}', facing away from the head "
+                        "(the screen's side), towards a rig camera behind the handheld",
+                        f"centre at x {c_mm[0]:+.1f}, y {c_mm[1]:+.1f}, z {c_mm[2]:+.1f} mm, "
+                        f"face towards ({n[0]:+.2f}, {n[1]:+.2f}, {n[2]:+.2f}), body frame",
+                        "flat and rigid on the case: the camera's offset is learned once",
+                    ),
+                )
+            )
+    if not out:
+        raise PrintError("--device: the rig has no 'device' or 'device:<name>' body to print")
+    return out
+
+
+def print_device_kit(
+    rig: Rig, out: str | Path, *, dpi: float = DEFAULT_DPI, page: str = "a4"
+) -> list[Path]:
+    """Write the handhelds' kit page (each device tag at its rig size); returns the files."""
+    kit = device_kit(rig)
+    ids = ",".join(str(t.id) for t in kit)
+    title = f"navapp handheld kit: tag36h11 ids {ids}, on the tablet or phone"
     return write_pages(kit_sheet(title, kit, page=page), out, dpi=dpi, title=title)
 
 

@@ -50,6 +50,7 @@ DEVICE_HELD_S = 5.0
 # A device whose last frame is older than this (s) has stopped sending (its page closed,
 # the tablet asleep, the network gone): the status line says so on every page.
 DEVICE_STOPPED_S = 3.0
+MAX_CAPTURE_AGE_S = 2.0  # a frame's capture time is kept at most this long before its arrival
 
 
 class UploadError(UserError):
@@ -227,8 +228,10 @@ class BrowserCameras:
             )
         return dev
 
-    def accept(self, name: str, data: bytes) -> CameraFrame:
-        """A checked frame, timestamped on arrival (the session clock), or ``UploadError``."""
+    def accept(self, name: str, data: bytes, captured_s: float | None = None) -> CameraFrame:
+        """A checked frame, timestamped on arrival (the session clock) or at ``captured_s``
+        when its source knows when it was captured (never later than its arrival, at most
+        ``MAX_CAPTURE_AGE_S`` before), or ``UploadError``."""
         dev = self.device(name)
         try:
             w, h = jpeg_size(data)
@@ -244,6 +247,8 @@ class BrowserCameras:
         t = now_s()
         self.last_frame_s[name] = t
         self.frames[name] = self.frames.get(name, 0) + 1
+        if captured_s is not None:
+            t = min(t, max(captured_s, t - MAX_CAPTURE_AGE_S))
         return CameraFrame(name, t, jpeg=bytes(data))
 
     def states(self) -> list[dict]:

@@ -38,12 +38,14 @@ def demo_app(
     loop_s: float = 12.0,
     preset: str = "paper",
     session_dir: str | Path | None = None,
+    handheld: bool = False,
 ) -> NavApp:
-    """The simulated rig with the pointer registration done and the simulator's targets."""
+    """The simulated rig with the pointer registration done and the simulator's targets;
+    ``handheld``: with the simulated handheld's tag body (``navapp demo --device sim``)."""
     from navapp.sim.digitization import simulated_registration
     from navapp.sim.live_source import SimLoopSource
 
-    source = SimLoopSource(preset, seed, image_scale=image_scale, loop_s=loop_s)
+    source = SimLoopSource(preset, seed, image_scale=image_scale, loop_s=loop_s, handheld=handheld)
     source.start()
     anatomy = Anatomy.load_template()
     icp, fids = simulated_registration(source.scene.head, anatomy)
@@ -231,7 +233,7 @@ def run_demo(
     lab_sim: bool = False,
     **kw: Any,
 ) -> int:
-    app = demo_app(**kw)
+    app = demo_app(handheld=device == "sim", **kw)
     if lab_sim:
         sim = attach_lab_sim(app, kw.get("seed", 1))
         emg = emg or EmgSpec(sim.spec.emg_name)

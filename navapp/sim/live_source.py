@@ -51,12 +51,12 @@ def _yield_to_everything() -> None:
         os.nice(19)
 
 
-def _render_clip(out: BinaryIO, preset: str, seed: int, scale: float, frames: int, q: int) -> None:
+def _render_clip(
+    out: BinaryIO, preset: str, seed: int, scale: float, frames: int, q: int, handheld: bool
+) -> None:
     """Child process: render ``frames`` frame sets, write them as pickled JPEG bytes."""
     _yield_to_everything()
-    from navapp.sim import SimScene
-
-    scene = SimScene(preset, seed, image_scale=scale)
+    scene = _scene(preset, seed, scale, handheld)
     try:
         for f in range(frames):
             images = scene.render(f)
@@ -70,8 +70,22 @@ def _render_clip(out: BinaryIO, preset: str, seed: int, scale: float, frames: in
         return
 
 
+def _scene(preset: str, seed: int, scale: float, handheld: bool):
+    """The demo's scene; ``handheld``: with the simulated handheld's tag body in it
+    (``sim/handheld.py``), where the device page's simulated camera is at each frame."""
+    from navapp.sim import SimScene
+
+    scene = SimScene(preset, seed, image_scale=scale)
+    if handheld:
+        from navapp.sim.handheld import DEMO_PATH, add_handheld
+
+        add_handheld(scene, DEMO_PATH)
+    return scene
+
+
 class SimLoopSource:
-    """Frames of ``SimScene(preset, seed, image_scale)`` at ``fps``, looped (see module doc)."""
+    """Frames of ``SimScene(preset, seed, image_scale)`` at ``fps``, looped (see module doc);
+    ``handheld``: the simulated handheld's tag body is in the scene and the rig."""
 
     kind = "simulated"
 
@@ -84,14 +98,13 @@ class SimLoopSource:
         loop_s: float = 12.0,
         fps: float | None = None,
         jpeg_quality: int = 85,
+        handheld: bool = False,
     ) -> None:
-        from navapp.sim import SimScene
-
-        self.scene = SimScene(preset, seed, image_scale=image_scale)
+        self.scene = _scene(preset, seed, image_scale, handheld)
         self.rig: Rig = self.scene.rig
         self.fps = float(fps or self.scene.fps)
         self.frames_total = max(2, round(loop_s * self.scene.fps))
-        self._args = (preset, seed, image_scale, self.frames_total, jpeg_quality)
+        self._args = (preset, seed, image_scale, self.frames_total, jpeg_quality, handheld)
         self._clip: list[dict[str, bytes | None]] = []
         self._stalled: set[str] = set()
         self._proc: subprocess.Popen | None = None
@@ -103,10 +116,10 @@ class SimLoopSource:
     def start(self) -> None:
         if self._proc is not None:
             return
-        preset, seed, scale, frames, q = self._args
+        preset, seed, scale, frames, q, handheld = self._args
         # A plain child interpreter (not multiprocessing): works whatever the main module is.
         cmd = [sys.executable, "-m", "navapp.sim.live_source"]
-        cmd += [preset, str(seed), repr(scale), str(frames), str(q)]
+        cmd += [preset, str(seed), repr(scale), str(frames), str(q), str(int(handheld))]
         self._proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stdin=subprocess.DEVNULL)
         self._reader = threading.Thread(
             target=self._receive, args=(self._proc.stdout,), daemon=True, name="navapp-sim-rx"
@@ -204,5 +217,6 @@ class SimLoopSource:
 
 
 if __name__ == "__main__":
-    _preset, _seed, _scale, _frames, _q = sys.argv[1:6]
-    _render_clip(sys.stdout.buffer, _preset, int(_seed), float(_scale), int(_frames), int(_q))
+    _preset, _seed, _scale, _frames, _q, _handheld = sys.argv[1:7]
+    _out = sys.stdout.buffer
+    _render_clip(_out, _preset, int(_seed), float(_scale), int(_frames), int(_q), _handheld == "1")

@@ -19,6 +19,7 @@ Image values are in DN (0..255) as float32 until the final conversion to uint8.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -283,6 +284,15 @@ class CameraRenderer:
         self._work = self.background.copy()  # compositing buffer, reset after each frame
         s = params.supersample
         self._w = ((np.arange(s, dtype=np.float32) + 0.5) / s).astype(np.float32)
+
+    def moved(self, T_world_cam: Array) -> CameraRenderer:
+        """This camera at another pose (a handheld's, each frame): the rays, background and
+        gain are the lens's and stay; the compositing buffer is shared, so render the
+        moved copies on one thread."""
+        out = copy.copy(self)
+        out.cam = self.cam.with_pose(T_world_cam)
+        out.T_cam_world = inv_T(out.cam.T_world_cam)
+        return out
 
     # ---- projection helpers -------------------------------------------------------
     def valid_cam(self, p_cam: Array) -> Array:

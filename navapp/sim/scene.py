@@ -405,10 +405,18 @@ class SimScene:
         return self._frame_scene(frame, self.clocks.camera_time_s(frame, i), c.row_time_s, c.height)
 
     def _frame_scene(
-        self, frame: int, t_row0_s: float, row_time_s: float = 0.0, rows: int = 0
+        self,
+        frame: int,
+        t_row0_s: float,
+        row_time_s: float = 0.0,
+        rows: int = 0,
+        *,
+        skip_bodies: tuple[str, ...] = (),
+        hidden_tags: tuple[int, ...] = (),
     ) -> FrameScene:
         """The scene at ``t_row0_s``; under a rolling shutter the meshes are posed at the
-        middle row's time and the tags row by row (``RollingShutter``)."""
+        middle row's time and the tags row by row (``RollingShutter``). ``skip_bodies``
+        are left out (a handheld in its own view), ``hidden_tags`` not drawn (covered)."""
         t_s = t_row0_s + row_time_s * rows / 2
         poses = self.poses_at(t_s)
         li = self.params.lighting
@@ -419,6 +427,8 @@ class SimScene:
         parts, colours, tags = [], [], []
         base = 0
         for name, body in self._bodies.items():
+            if name in skip_bodies:
+                continue
             T = poses[name]
             for part in body.parts:
                 parts.append(PartInstance(part, T, base))
@@ -427,6 +437,8 @@ class SimScene:
                 colours.append(255.0 * part.albedo_bgr * shade[:, None] * LIGHT_TINT_BGR)
                 base += len(part.faces)
             for spec in body.tags:
+                if spec.id in hidden_tags:
+                    continue
                 T_wt = T @ spec.T_body_tag
                 cos_l = max(0.0, float(T_wt[:3, 2] @ self.light_world))
                 extra = {}
@@ -486,6 +498,25 @@ class SimScene:
         fs = self._camera_scene(frame, r.index)
         lay = self.events.active(frame, r.index)
         return self._render_camera(r, fs, lay, self.noise_seed(frame, r.index))[1]
+
+    def render_view(
+        self,
+        frame: int,
+        renderer: CameraRenderer,
+        *,
+        skip_bodies: tuple[str, ...] = (),
+        hidden_tags: tuple[int, ...] = (),
+    ) -> Array:
+        """uint8 BGR image of ``frame`` seen by ``renderer`` (one of this scene's, possibly
+        ``moved``: a handheld's pose of that frame), without ``skip_bodies`` and
+        ``hidden_tags``, no events; the frame set's time (synchronized cameras)."""
+        fs = self._frame_scene(
+            frame,
+            self.state(frame).timestamp_s,
+            skip_bodies=skip_bodies,
+            hidden_tags=hidden_tags,
+        )
+        return renderer.compose(renderer.layout(fs, []), fs, self.noise_seed(frame, renderer.index))
 
     def render_with_truth(self, frame: int) -> tuple[dict[str, Array], dict[str, CameraTruth]]:
         """Images and truth of every camera; cameras are rendered in parallel threads."""

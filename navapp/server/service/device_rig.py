@@ -32,7 +32,11 @@ from navapp.device_pose import (
 from navapp.pipeline import NavState
 from navapp.pose_history import PoseHistory
 
-RIG_WAIT_S = 0.15  # at most this long a device frame waits for the rig's next frame set
+RIG_WAIT_S = 0.4  # at most this long a device frame waits for the rig's next frame set
+# Rig frame sets further apart than this (s) bracket no device frame: a hand turns a tablet
+# a few degrees in that time. Wider than the coil's MAX_GAP_S: a loaded machine tracks the
+# rig at 5 frame sets/s, and an interpolated pose beats none for the overlay.
+RIG_MAX_GAP_S = 0.4
 
 
 class RigPoses:
@@ -41,7 +45,9 @@ class RigPoses:
 
     def __init__(self, rig: Rig) -> None:
         self.bodies = tuple(b for b in rig.bodies if is_device_body(b))
-        self._history = {b: PoseHistory(lookup=rig_sample_at) for b in self.bodies}
+        self._history = {
+            b: PoseHistory(max_gap_s=RIG_MAX_GAP_S, lookup=rig_sample_at) for b in self.bodies
+        }
         self._cond = threading.Condition()
 
     def remember(self, st: NavState) -> None:

@@ -307,9 +307,10 @@ class DeviceHub:
         self.latest.pop(name, None)
         return dev
 
-    async def upload(self, name: str, data: bytes) -> DeviceView:
-        """Check, track and answer one frame (app loop; the work runs on the device thread)."""
-        frame = self.cameras.accept(name, data)
+    async def upload(self, name: str, data: bytes, captured_s: float | None = None) -> DeviceView:
+        """Check, track and answer one frame (app loop; the work runs on the device thread);
+        ``captured_s``: its capture time when known (else its arrival)."""
+        frame = self.cameras.accept(name, data, captured_s)
         if name in self._busy:
             raise DeviceBusyError(
                 f"device {name!r}: the previous frame is still being tracked; "

@@ -103,9 +103,11 @@ async def upload_frame(request: web.Request) -> web.Response:
             "set up a browser device (POST /api/devices) and upload to its name"
         )
     data = await read_body(request, MAX_UPLOAD_BYTES, "frame")
+    feed = request.app[HANDHELD_KEY]  # the demo's simulated handheld knows its frames' time
+    captured_s = None if feed is None else feed.captured_s(data)
 
     async def answer() -> dict:
-        return (await hub.upload(name, data)).to_json()
+        return (await hub.upload(name, data, captured_s)).to_json()
 
     return await device_answer(answer())
 
@@ -175,5 +177,7 @@ async def sim_handheld_frame(request: web.Request) -> web.Response:
     st = app.state
     frame = 0 if st is None or st.frameset.source_frame is None else st.frameset.source_frame
     pool = request.app[DEVICES_KEY].pool  # the device thread: never the rig's tracking
-    data = await asyncio.get_running_loop().run_in_executor(pool, feed.jpeg, frame)
+    captured_s = None if st is None else st.timestamp_s
+    loop = asyncio.get_running_loop()
+    data = await loop.run_in_executor(pool, feed.jpeg, frame, captured_s)
     return web.Response(body=data, content_type="image/jpeg")
