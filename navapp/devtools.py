@@ -42,9 +42,11 @@ def start_demo(
     *,
     start_timeout_s: float = 60.0,
     whole_clip: bool = False,
+    handheld_body: bool = False,
     **server_kw: Any,
 ) -> tuple[AppThread, Server]:
-    """``(thread, server)`` of the demo on a free loopback port, its loop in a thread.
+    """``(thread, server)`` of the demo on a free loopback port, its loop in a thread;
+    ``handheld_body``: the simulated handheld's tag in the rig (``navapp demo --device sim``).
 
     With ``whole_clip`` it returns once the simulated clip is rendered and the renderer
     has exited (as in a demo that has run for a minute: what benchmarks measure). The
@@ -52,7 +54,7 @@ def start_demo(
     """
 
     async def main() -> Server:
-        app = demo_app(image_scale=image_scale, loop_s=loop_s)
+        app = demo_app(image_scale=image_scale, loop_s=loop_s, handheld=handheld_body)
         return await Server(app, "127.0.0.1", 0, **server_kw).start()
 
     th = AppThread(main)

@@ -236,8 +236,9 @@ function statsText() {
   const fps = t.length > 1 ? (1000 * (t.length - 1)) / (t[t.length - 1] - t[0]) : 0;
   const a = page.shown && page.shown.answer;
   const rep = a && a.reprojection_px !== null ? `reprojection ${a.reprojection_px.toFixed(2)} px` : "reprojection —";
+  const src = a && a.source ? ` · pose: ${a.source}` : "";  // own view, rig, or both fused
   return `upload→pose ${f(page.uploadToPose, 0.5)} ms (p95 ${f(page.uploadToPose, 0.95)}) · ` +
-    `pose→draw ${f(page.poseToDraw, 0.5)} ms (p95 ${f(page.poseToDraw, 0.95)}) · ${fps.toFixed(1)} fps · ${rep}`;
+    `pose→draw ${f(page.poseToDraw, 0.5)} ms (p95 ${f(page.poseToDraw, 0.95)}) · ${fps.toFixed(1)} fps · ${rep}${src}`;
 }
 
 function drawImage(bitmap) {

@@ -12,6 +12,7 @@ from dataclasses import replace
 import cv2
 import numpy as np
 import pytest
+from apiclient import send
 
 from navapp.anatomy import Anatomy
 from navapp.cameras.browser import BrowserCameras
@@ -22,18 +23,26 @@ from navapp.device_pose import (
     PoseEstimate,
     RigOffset,
     RigSample,
-    adjoint,
     fuse,
     rig_T_cam_head,
 )
+from navapp.devtools import start_demo
 from navapp.frames import CameraFrame, FrameSet
 from navapp.geometry import inv_T, look_at_T_world_cam, make_T, project_points, so3_exp
 from navapp.pipeline import NavigationPipeline
 from navapp.server.service.device_rig import DeviceRigLink, RigPoses
 from navapp.server.service.devices import DeviceTracker
+from navapp.server.service.loop_thread import wait_until
 from navapp.sim import SimScene
 from navapp.sim.digitization import simulated_registration
-from navapp.sim.handheld import BODY, NAME, HandheldPath, SimHandheld, add_handheld
+from navapp.sim.handheld import (
+    BODY,
+    NAME,
+    HandheldFeed,
+    HandheldPath,
+    SimHandheld,
+    add_handheld,
+)
 from navapp.sim.presets import Events, get_params
 from navapp.targeting import stimulation_point
 from navapp.tracking.body_pose import right_perturb
@@ -263,3 +272,35 @@ def test_device_tracked_from_the_rig_while_its_camera_sees_no_head_tag() -> None
     err_deg = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
     assert err_mm < 3.0 and err_deg < 1.0, (err_mm, err_deg)
     assert max(errors_px) < 3.0, errors_px
+
+
+@pytest.mark.slow
+def test_the_demo_with_the_simulated_handheld_fuses_its_two_poses() -> None:
+    """``navapp demo --device sim``: the simulated handheld's images, fetched and uploaded
+    as the device page does, are posed from their own view and the rig's, fused once the
+    offset is learned, and ``/api/status`` says so."""
+    th, server = start_demo(
+        image_scale=1 / 3, loop_s=1.0, handheld_body=True, handheld=HandheldFeed(seed=1)
+    )
+    try:
+        app = server.app
+        assert BODY in app.rig.bodies
+        assert wait_until(lambda: app.frames_tracked > 10, 60)
+        port = server.port
+        r = send(port, "POST", "/api/devices", {"name": NAME, "width": 640, "height": 360})
+        assert r.status == 201, r.body
+        sources = []
+        for _ in range(30):
+            jpeg = send(port, "GET", "/api/sim/handheld.jpg")
+            assert jpeg.status == 200
+            r = send(port, "POST", f"/api/cameras/{NAME}/upload", jpeg.body, "image/jpeg")
+            assert r.status == 200, r.body
+            sources.append(r.json["source"])
+        device = send(port, "GET", "/api/status").json["devices"][NAME]
+    finally:
+        th.stop()
+    assert sources.count("fused") >= 5, sources
+    assert device["source"] in ("own", "rig", "fused")
+    offset = device["rig_offset"]
+    assert offset["body"] == BODY and offset["source"] == "learned"
+    assert offset["frames"] >= 10 and offset["spread_mm"] < 5.0, offset
