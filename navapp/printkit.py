@@ -274,24 +274,36 @@ def coil_kit(spec: CoilSpec) -> list[PlacedTag]:
     """The coil's tags (``coilmesh.figure8_coil``) with where each goes, in words and in the
     coil frame that rig.json declares."""
     _, tags = figure8_coil(spec)
-    out = []
-    for t in tags:
-        c_mm = 1000.0 * t.T_coil_tag[:3, 3]
-        n = t.T_coil_tag[:3, 2]
-        out.append(
-            PlacedTag(
-                t.id,
-                t.size_m,
-                (
-                    t.where,
-                    f"centre at x {c_mm[0]:+.1f}, y {c_mm[1]:+.1f}, z {c_mm[2]:+.1f} mm, face "
-                    f"towards ({n[0]:+.2f}, {n[1]:+.2f}, {n[2]:+.2f}), coil frame",
-                    "(coil frame: origin at the scalp-facing centre, +x along the handle, "
-                    "+z into the head)",
-                ),
-            )
-        )
-    return out
+    frame = "(coil frame: origin at the scalp-facing centre, +x along the handle, +z into the head)"
+    return [
+        PlacedTag(t.id, t.size_m, (t.where, placement(t.T_coil_tag, "coil frame"), frame))
+        for t in tags
+    ]
+
+
+def placement(T_body_tag: np.ndarray, frame: str) -> str:
+    """Where a tag sits on its body, in words: its centre (mm) and where its face looks."""
+    c_mm, n = 1000.0 * T_body_tag[:3, 3], T_body_tag[:3, 2]
+    return (
+        f"centre at x {c_mm[0]:+.1f}, y {c_mm[1]:+.1f}, z {c_mm[2]:+.1f} mm, face "
+        f"towards ({n[0]:+.2f}, {n[1]:+.2f}, {n[2]:+.2f}), {frame}"
+    )
+
+
+def print_kit(
+    kit: Sequence[PlacedTag],
+    name: str,
+    note: str,
+    out: str | Path,
+    *,
+    dpi: float = DEFAULT_DPI,
+    page: str = "a4",
+) -> list[Path]:
+    """Write a body's kit page (every tag at its size and where it goes), titled with its
+    ``name``, the ids and a ``note``; returns the files."""
+    ids = ",".join(str(t.id) for t in kit)
+    title = f"navapp {name}: tag36h11 ids {ids}, {note}"
+    return write_pages(kit_sheet(title, kit, page=page), out, dpi=dpi, title=title)
 
 
 def print_coil_kit(
@@ -299,9 +311,7 @@ def print_coil_kit(
 ) -> list[Path]:
     """Write the coil's kit page (every tag at its size and where it goes); returns the files."""
     kit = coil_kit(spec)
-    ids = ",".join(str(t.id) for t in kit)
-    title = f"navapp coil kit: tag36h11 ids {ids}, each on its own mount"
-    return write_pages(kit_sheet(title, kit, page=page), out, dpi=dpi, title=title)
+    return print_kit(kit, "coil kit", "each on its own mount", out, dpi=dpi, page=page)
 
 
 def device_kit(rig: Rig) -> list[PlacedTag]:
@@ -311,22 +321,15 @@ def device_kit(rig: Rig) -> list[PlacedTag]:
     for body in rig.bodies.values():
         if not is_device_body(body.name):
             continue
-        for t in body.tags:
-            c_mm = 1000.0 * t.T_body_tag[:3, 3]
-            n = t.T_body_tag[:3, 2]
-            out.append(
-                PlacedTag(
-                    t.id,
-                    t.size_m,
-                    (
-                        f"on the handheld of body '{body.name}', facing away from the head "
-                        "(the screen's side), towards a rig camera behind the handheld",
-                        f"centre at x {c_mm[0]:+.1f}, y {c_mm[1]:+.1f}, z {c_mm[2]:+.1f} mm, "
-                        f"face towards ({n[0]:+.2f}, {n[1]:+.2f}, {n[2]:+.2f}), body frame",
-                        "flat and rigid on the case: the camera's offset is learned once",
-                    ),
-                )
-            )
+        where = (
+            f"on the handheld of body '{body.name}', facing away from the head "
+            "(the screen's side), towards a rig camera behind the handheld"
+        )
+        rigid = "flat and rigid on the case: the camera's offset is learned once"
+        out += [
+            PlacedTag(t.id, t.size_m, (where, placement(t.T_body_tag, "body frame"), rigid))
+            for t in body.tags
+        ]
     if not out:
         raise PrintError("--device: the rig has no 'device' or 'device:<name>' body to print")
     return out
@@ -337,9 +340,7 @@ def print_device_kit(
 ) -> list[Path]:
     """Write the handhelds' kit page (each device tag at its rig size); returns the files."""
     kit = device_kit(rig)
-    ids = ",".join(str(t.id) for t in kit)
-    title = f"navapp handheld kit: tag36h11 ids {ids}, on the tablet or phone"
-    return write_pages(kit_sheet(title, kit, page=page), out, dpi=dpi, title=title)
+    return print_kit(kit, "handheld kit", "on the tablet or phone", out, dpi=dpi, page=page)
 
 
 # ---------------------------------------------------------------- raster (PNG)

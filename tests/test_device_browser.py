@@ -315,7 +315,7 @@ def test_simulated_handheld_goes_through_the_device_path(demo) -> None:
         )
         dev = server.app.devices.status()["handheld"]
         assert dev["frames"] > 0 and not dev["calibrated"]
-        assert server.handheld.step >= dev["frames"]
+        assert server.handheld.served >= dev["frames"]
     finally:
         page.close()
 

@@ -37,9 +37,9 @@ from navapp.sim import SimScene
 from navapp.sim.digitization import simulated_registration
 from navapp.sim.handheld import (
     BODY,
+    DEMO_PATH,
     NAME,
     HandheldFeed,
-    HandheldPath,
     SimHandheld,
     add_handheld,
 )
@@ -204,14 +204,7 @@ def test_sources_that_disagree_are_not_averaged() -> None:
 
 # Twelve steps one way, then back; the head tags are covered from the handheld for the
 # last part of the way back (steps 13-20), after 13 frames in which it learns the offset.
-PATH = HandheldPath(
-    views=12,
-    azimuth_deg=(-22.0, -10.0),
-    elevation_deg=(8.0, 14.0),
-    distance_m=0.28,
-    hidden=(0.55, 0.95),
-    look_offset_head=(0.0, 0.0, 0.025),
-)
+PATH = replace(DEMO_PATH, views=12, hidden=(0.55, 0.95))  # the demo's arc, quicker
 LEARN, HIDDEN = range(0, 13), range(13, 21)
 
 

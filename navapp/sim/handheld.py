@@ -194,6 +194,7 @@ class HandheldFeed:
         self.quality = jpeg_quality
         self._lock = threading.Lock()
         self._captured: dict[int, float] = {}  # hash of a served image -> its capture time
+        self.served = 0  # images served
 
     def jpeg(self, frame: int, captured_s: float | None = None) -> bytes:
         """The handheld image (JPEG) of clip ``frame`` (any thread); ``captured_s``: the
@@ -201,6 +202,7 @@ class HandheldFeed:
         when the page uploads these very bytes."""
         with self._lock:
             img = self.handheld.render(frame)
+            self.served += 1
         ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, self.quality])
         if not ok:
             raise RuntimeError("the handheld image could not be encoded")

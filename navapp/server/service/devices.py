@@ -57,6 +57,7 @@ from navapp.server.service.views import (
     blend_layer,
     outline,
 )
+from navapp.tracking.body_pose import BodyPose
 from navapp.tracking.tracker import Tracker
 
 AXIS_BEHIND_M = 0.03  # the drawn coil axis starts this far behind the coil centre
@@ -229,7 +230,7 @@ class DeviceTracker:
         self.index += 1
         return view
 
-    def _pose(self, head: Any, t_s: float) -> tuple[np.ndarray | None, str]:
+    def _pose(self, head: BodyPose | None, t_s: float) -> tuple[np.ndarray | None, str]:
         """``T_cam_head`` from the device's own view of the head, the rig's view of the
         device's tag body, or both fused, with its source."""
         own = None if head is None else PoseEstimate(head.T_world_body, head.cov)
