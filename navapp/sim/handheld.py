@@ -38,7 +38,6 @@ BODY = f"{DEVICE_BODY}:{NAME}"  # its tag body in the rig
 TAG_ID = 20  # clear of the head (0-3), coil (4, 7, 8) and pointer (5, 6) tags
 TAG_SIZE_M = 0.04
 CASE_BGR = (0.16, 0.16, 0.18)
-CAPTURES_KEPT = 8  # served images whose capture time is remembered
 
 
 @dataclass(frozen=True)
@@ -193,34 +192,32 @@ class HandheldFeed:
         self.handheld = SimHandheld(preset, seed, path)
         self.quality = jpeg_quality
         self._lock = threading.Lock()
-        self._captured: dict[int, float] = {}  # hash of a served image -> its capture time
         self.served = 0  # images served
+        self._captured_s: float | None = None  # the capture time of the latest image
 
     def jpeg(self, frame: int, captured_s: float | None = None) -> bytes:
         """The handheld image (JPEG) of clip ``frame`` (any thread); ``captured_s``: the
-        capture time of that clip frame on the session clock, told back by ``captured_s``
-        when the page uploads these very bytes."""
+        capture time of that clip frame on the session clock (``captured_s()``)."""
         with self._lock:
             img = self.handheld.render(frame)
             self.served += 1
+            self._captured_s = captured_s
         ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, self.quality])
         if not ok:
             raise RuntimeError("the handheld image could not be encoded")
-        data = buf.tobytes()
-        if captured_s is not None:
-            with self._lock:
-                self._captured[hash(data)] = captured_s
-                while len(self._captured) > CAPTURES_KEPT:
-                    self._captured.pop(next(iter(self._captured)))
-        return data
+        return buf.tobytes()
 
-    def captured_s(self, data: bytes) -> float | None:
-        """When the scene of a served image was captured, or None for other bytes: the
-        simulated camera's frame time, as a real camera's would come with its frame (its
-        upload reaches the server a fetch, a render and an upload later, while the
-        handheld and the head move on)."""
+    def captured_s(self, device: str) -> float | None:
+        """When the scene of the latest image served was captured, for an upload of
+        ``device`` (None for any other device): the simulated camera's frame time, as a
+        real camera's would come with its frame (its upload reaches the server a fetch, a
+        re-encode and an upload later, while the handheld and the head move on). The
+        device page takes, encodes and uploads one image at a time, so the next upload of
+        ``NAME`` is the latest image."""
+        if device != NAME:
+            return None
         with self._lock:
-            return self._captured.get(hash(data))
+            return self._captured_s
 
     def close(self) -> None:
         self.handheld.close()

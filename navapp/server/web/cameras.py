@@ -104,7 +104,7 @@ async def upload_frame(request: web.Request) -> web.Response:
         )
     data = await read_body(request, MAX_UPLOAD_BYTES, "frame")
     feed = request.app[HANDHELD_KEY]  # the demo's simulated handheld knows its frames' time
-    captured_s = None if feed is None else feed.captured_s(data)
+    captured_s = None if feed is None else feed.captured_s(name)
 
     async def answer() -> dict:
         return (await hub.upload(name, data, captured_s)).to_json()

@@ -25,7 +25,8 @@ HTTP_KEY = web.AppKey("http", aiohttp.ClientSession)
 DEVICES_KEY = web.AppKey("devices", DeviceHub)
 POLICY_KEY = web.AppKey("policy", DoorPolicy)
 URL_KEY = web.AppKey("url", object)  # () -> the link to open, token included
-# The demo's simulated handheld (``sim/handheld.py``: ``jpeg(frame) -> bytes``), or None
+# The demo's simulated handheld (``sim/handheld.py``: ``jpeg(frame, captured_s) -> bytes``,
+# ``captured_s(device) -> float | None``), or None
 HANDHELD_KEY = web.AppKey("handheld", object)
 
 MAX_JSON_BYTES = 64 * 1024
