@@ -184,6 +184,7 @@ const page = {
   shown: null,  // {bitmap, answer, arrived}: the frame drawn now
   next: null,  // the newest answered frame, drawn at the next animation frame
   lastPose: null,  // the last answered frame whose head was tracked
+  video: null,  // the undistorting video layer (device_video.js), made when a lens needs it
   paused: false,
   uploadToPose: new Samples(STATS_N),
   poseToDraw: new Samples(STATS_N),
@@ -215,8 +216,8 @@ function warnings(answer) {
   const out = [];
   const cam = answer && answer.camera;
   if (cam && !cam.calibrated) {
-    const only = /\(calibrated at (.*) only\)/.exec(cam.intrinsics || "");
-    const at = only ? ` at ${cam.width}x${cam.height} (calibrated at ${only[1]} only)` : "";
+    const sizes = (cam.calibrated_at || []).join(", ");
+    const at = sizes ? ` at ${cam.width}x${cam.height} (calibrated at ${sizes} only)` : "";
     out.push(["caution", `UNCALIBRATED camera${at}: field-of-view guess · tap "Calibrate camera"`]);
   }
   if (answer && !answer.tracked) {
@@ -299,7 +300,10 @@ function render(sc, renderers, next) {
   drawImage(next.bitmap);
   // Overlay: the image through the pinhole the 3D layer is drawn with (device_video.js).
   const undistorted = page.mode === "overlay" && hasLens(cam.dist);
-  if (undistorted) page.video.draw(next.bitmap, cam);
+  if (undistorted) {  // its own WebGL context, made the first time a lens needs it
+    page.video = page.video || new UndistortedVideo($("image-gl"));
+    page.video.draw(next.bitmap, cam);
+  }
   $("image-gl").style.visibility = undistorted ? "visible" : "hidden";
   if (a.tracked) page.lastPose = next;
   const posed = a.tracked ? next : page.lastPose;
@@ -444,7 +448,6 @@ async function main() {
   const sc = await new DeviceScene().load().catch((e) => { navapp.say(`3D scene not loaded: ${e.message}`, true); return null; });
   page.scene = sc;
   const renderers = {overlay: makeRenderer($("gl-overlay"), true), side: makeRenderer($("gl-side"), false)};
-  page.video = new UndistortedVideo($("image-gl"));
   const refreshState = async () => {
     try {
       if (sc) sc.setState(await navapp.json("/api/scene/state"));

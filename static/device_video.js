@@ -56,6 +56,7 @@ export class UndistortedVideo {
       this.texture = new THREE.Texture(bitmap);
       Object.assign(this.texture, {flipY: false, colorSpace: THREE.NoColorSpace, generateMipmaps: false,
         minFilter: THREE.LinearFilter, magFilter: THREE.LinearFilter});
+      this.renderer.setSize(width, height, false);  // each call reallocates the drawing buffer
     }
     this.texture.image = bitmap;
     this.texture.needsUpdate = true;
@@ -64,8 +65,7 @@ export class UndistortedVideo {
     u.size.value.set(width, height);
     const K = camera.K;
     u.k.value.set(K[0][0], K[1][1], K[0][2], K[1][2]);
-    u.d.value = Array.from({length: 12}, (_, i) => camera.dist[i] || 0);
-    this.renderer.setSize(width, height, false);
+    for (let i = 0; i < 12; i++) u.d.value[i] = camera.dist[i] || 0;
     this.renderer.render(this.scene, this.camera);
   }
 }

@@ -90,6 +90,7 @@ class DeviceCamera:
     model: CameraModel
     # "calibration <file>" (maybe "... scaled from WxH") or "guess: hfov 65.0 deg"
     intrinsics: str
+    calibrated_at: tuple[str, ...] = ()  # a guess: the sizes ("WxH") calibrated on its page
 
     @property
     def name(self) -> str:
@@ -104,6 +105,7 @@ class DeviceCamera:
             "K": m.K.tolist(),
             "dist": m.dist.tolist(),
             "intrinsics": self.intrinsics,
+            "calibrated_at": list(self.calibrated_at),
         }
 
 
@@ -188,9 +190,9 @@ class BrowserCameras:
                 raise UploadError(f"hfov_deg: expected degrees 20..150, got {hfov!r:.40}")
             K = guessed_intrinsics(width, height, float(hfov))
             model = CameraModel(name, width, height, K, np.zeros(5))
-            sizes = ", ".join(f"{w}x{h}" for w, h in sorted(self.learned.get(name, {})))
-            only = f" (calibrated at {sizes} only)" if sizes else ""
-            dev = DeviceCamera(model, f"guess: hfov {float(hfov):.1f} deg{only}")
+            sizes = tuple(f"{w}x{h}" for w, h in sorted(self.learned.get(name, {})))
+            only = f" (calibrated at {', '.join(sizes)} only)" if sizes else ""
+            dev = DeviceCamera(model, f"guess: hfov {float(hfov):.1f} deg{only}", sizes)
         self.devices[name] = dev
         if page is not None:
             self.pages[name] = page

@@ -29,7 +29,7 @@ from navapp.calibration.intrinsics import (
     load_intrinsics,
     save_calibration,
 )
-from navapp.cameras.browser import DeviceBusyError, UploadError
+from navapp.cameras.browser import UploadError
 from navapp.frames import FrameError
 from navapp.server.service.calibrate import LiveIntrinsics
 from navapp.server.service.errors import AppError
@@ -119,19 +119,10 @@ class DeviceCalibrations:
         frame = self.hub.cameras.accept(name, data)  # a frame of another size: UploadError
         if not step.capturing:
             return self.status(name)
-        if name in self._busy:
-            raise DeviceBusyError(
-                f"device {name!r}: the previous frame is still being looked at; "
-                "send the next one after its answer"
-            )
-        self._busy.add(name)
         before = step.frames_with_board  # only this device's one frame in flight moves it
-        try:
-            kept = await asyncio.get_running_loop().run_in_executor(
-                self.hub.pool, _offer, step, frame, f"{name}#{step.frames_seen:06d}"
-            )
-        finally:
-            self._busy.discard(name)
+        kept = await self.hub.one_at_a_time(
+            self._busy, name, "looked at", _offer, step, frame, f"{name}#{step.frames_seen:06d}"
+        )
         found = step.frames_with_board > before
         self._misses[name] = 0 if found else self._misses.get(name, 0) + 1
         return self.status(name) | {"kept": kept}

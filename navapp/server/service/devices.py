@@ -30,9 +30,10 @@ from __future__ import annotations
 import asyncio
 import time
 from collections import deque
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import cv2
 import numpy as np
@@ -63,6 +64,7 @@ from navapp.tracking.tracker import Tracker
 AXIS_BEHIND_M = 0.03  # the drawn coil axis starts this far behind the coil centre
 FPS_WINDOW = 30  # answered frames the device's frame rate is measured over
 FPS_STALE_S = 2.0  # a device that has sent nothing for this long has no frame rate
+Result = TypeVar("Result")
 
 
 def _pixel(dev: DeviceCamera, T_cam_head: np.ndarray, p_head: np.ndarray) -> list | None:
@@ -308,23 +310,31 @@ class DeviceHub:
         self.latest.pop(name, None)
         return dev
 
+    async def one_at_a_time(
+        self, busy: set[str], name: str, doing: str, fn: Callable[..., Result], *args: Any
+    ) -> Result:
+        """``fn(*args)`` on the devices' thread for one frame of ``name``; a frame that
+        arrives while the previous one is still being ``doing`` is refused (429): the page
+        sends the next frame after each answer."""
+        if name in busy:
+            raise DeviceBusyError(
+                f"device {name!r}: the previous frame is still being {doing}; "
+                "send the next one after its answer"
+            )
+        busy.add(name)
+        try:
+            return await asyncio.get_running_loop().run_in_executor(self.pool, fn, *args)
+        finally:
+            busy.discard(name)
+
     async def upload(self, name: str, data: bytes, captured_s: float | None = None) -> DeviceView:
         """Check, track and answer one frame (app loop; the work runs on the device thread);
         ``captured_s``: its capture time when known (else its arrival)."""
         frame = self.cameras.accept(name, data, captured_s)
-        if name in self._busy:
-            raise DeviceBusyError(
-                f"device {name!r}: the previous frame is still being tracked; "
-                "send the next one after its answer"
-            )
-        self._busy.add(name)
-        try:
-            tracker = self.trackers[name]
-            st = self.app.state
-            loop = asyncio.get_running_loop()
-            view = await loop.run_in_executor(self.pool, tracker.step, frame, st)
-        finally:
-            self._busy.discard(name)
+        tracker = self.trackers[name]
+        view = await self.one_at_a_time(
+            self._busy, name, "tracked", tracker.step, frame, self.app.state
+        )
         if self.trackers.get(name) is tracker:
             self.latest[name] = view
             self._answered[name].append(now_s())
