@@ -33,6 +33,9 @@ from navapp.tracking.body_pose import BodyPose, relative_pose, right_log, right_
 
 MIN_OFFSET_FRAMES = 10  # frames with both sources before the learned offset is used
 OFFSET_FRAMES_KEPT = 300  # the newest pairs the offset is averaged over
+# Once the offset has settled it is refitted every this many pairs, from its last value (a
+# fit over 300 pairs takes ~10 ms on the devices' one thread; every frame needs none).
+REFIT_EVERY = 10
 # Consecutive frames' errors are correlated (the same hand pose, the same lighting), so the
 # offset is taken as known no better than this many independent frames would make it.
 OFFSET_INDEPENDENT_FRAMES = 30
@@ -166,6 +169,7 @@ class OffsetLearner:
     def __init__(self, kept: int = OFFSET_FRAMES_KEPT) -> None:
         self._pairs: deque[np.ndarray] = deque(maxlen=kept)
         self.estimate: RigOffset | None = None
+        self._added = 0
 
     def __len__(self) -> int:
         return len(self._pairs)
@@ -173,15 +177,21 @@ class OffsetLearner:
     def add(self, T_body_head: np.ndarray, T_cam_head: np.ndarray) -> RigOffset | None:
         """Take one frame's pair; the current estimate (None below ``MIN_OFFSET_FRAMES``)."""
         self._pairs.append(T_body_head @ inv_T(T_cam_head))
-        if len(self._pairs) >= MIN_OFFSET_FRAMES:
-            self.estimate = robust_mean_pose(np.array(self._pairs))
+        self._added += 1
+        settled = self._added >= 2 * MIN_OFFSET_FRAMES and self.estimate is not None
+        if len(self._pairs) < MIN_OFFSET_FRAMES:
+            return self.estimate
+        if not settled or self._added % REFIT_EVERY == 0:
+            start = self.estimate.T_body_cam if settled else None
+            self.estimate = robust_mean_pose(np.array(self._pairs), start=start)
         return self.estimate
 
 
-def robust_mean_pose(Ts: np.ndarray, iters: int = 8) -> RigOffset:
-    """The robust average of rigid poses ``Ts`` (n, 4, 4) (see ``OffsetLearner``)."""
+def robust_mean_pose(Ts: np.ndarray, iters: int = 8, start: np.ndarray | None = None) -> RigOffset:
+    """The robust average of rigid poses ``Ts`` (n, 4, 4) (see ``OffsetLearner``), from
+    ``start`` (a previous average) or else from the medoid, which outliers cannot drag."""
     n = len(Ts)
-    T = _medoid(Ts)
+    T = _medoid(Ts) if start is None else np.array(start, float)
     keep = np.ones(n, bool)
     for _ in range(iters):
         d = _right_logs(T, Ts)  # (n, 6) [w, v], pose frame

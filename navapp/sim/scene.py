@@ -489,16 +489,6 @@ class SimScene:
         """uint8 BGR image of every camera at ``frame``."""
         return self.render_with_truth(frame)[0]
 
-    def render_camera(self, frame: int, name: str) -> Array:
-        """uint8 BGR image of one camera at ``frame``: a moving handheld is one camera of
-        many viewpoints a frame (``sim/handheld.py``), and rendering them all would waste."""
-        r = next((r for r in self.renderers if r.cam.name == name), None)
-        if r is None:
-            raise KeyError(f"no camera {name!r} in the scene")
-        fs = self._camera_scene(frame, r.index)
-        lay = self.events.active(frame, r.index)
-        return self._render_camera(r, fs, lay, self.noise_seed(frame, r.index))[1]
-
     def render_view(
         self,
         frame: int,

@@ -79,6 +79,7 @@ class BodyNodes:
         self.app = app
         self.h: dict[str, Any] = {}
         self._target_nodes: list[str] = []
+        self._tag_nodes: list[tuple[int, Any]] = []  # (tag id, node): coloured per frame
         self.scene_frame: int | None = None  # the state whose poses the scene holds now
         self.scene_sent_s = 0.0
         self._build()
@@ -127,6 +128,7 @@ class BodyNodes:
                 wxyz=wxyz,
                 position=pos,
             )
+            self._tag_nodes.append((tag.id, self.h[name]))
         self.h["/head/stim"] = s.add_icosphere(
             "/head/stim", radius=0.0035, color=STIM, visible=False
         )
@@ -145,8 +147,10 @@ class BodyNodes:
                 opacity=COIL_OPACITY,
             )
         for q in quads:  # where rig.json says each sticker is; green while a camera sees it
-            name = f"/coil/tags/{q.name.removeprefix('tag_')}"
+            tid = q.name.removeprefix("tag_")
+            name = f"/coil/tags/{tid}"
             self.h[name] = s.add_mesh_simple(name, q.vertices, q.faces, color=GREY, side="double")
+            self._tag_nodes.append((int(tid), self.h[name]))
         self.h["/coil/axis"] = s.add_line_segments(
             "/coil/axis",
             np.array([[[0.0, 0.0, AXIS_M[0]], [0.0, 0.0, AXIS_M[1]]]]),
@@ -262,9 +266,8 @@ class BodyNodes:
             seen = set()
             for c in st.cameras.values():
                 seen.update(c.tags)
-            for name, handle in h.items():
-                if name.startswith(("/head/tags/", "/coil/tags/")):
-                    handle.color = GREEN if int(name.rsplit("/", 1)[1]) in seen else GREY
+            for tid, handle in self._tag_nodes:
+                handle.color = GREEN if tid in seen else GREY
             for name, c in st.cameras.items():
                 col = {"tracking": GREEN, "no tags": AMBER}.get(c.state, RED)
                 h[f"/cameras/{name}"].color = col

@@ -93,11 +93,9 @@ class DeviceRigLink:
     def pose(self, own: PoseEstimate | None, t_s: float) -> tuple[PoseEstimate | None, str]:
         """The device's ``T_cam_head`` at its frame's time ``t_s`` and its source (``own``,
         ``rig``, ``fused``, ``none``); learns the offset from frames with both."""
-        if self.body is None:
-            return own, "own" if own is not None else "none"
-        sample = self.poses.at(self.body, t_s)
+        sample = None if self.body is None else self.poses.at(self.body, t_s)
         if sample is None:
-            return own, "own" if own is not None else "none"
+            return fuse(own, None)
         if own is not None and self.given is None:
             self.learner.add(sample.T_body_head, own.T)
         offset = self.offset

@@ -171,8 +171,8 @@ class DeviceTracker:
         self,
         dev: DeviceCamera,
         rig: Rig,
-        brain: BrainOverlay | None = None,
-        link: DeviceRigLink | None = None,
+        brain: BrainOverlay | None,
+        link: DeviceRigLink,
     ) -> None:
         self.dev = dev
         self.brain = brain
@@ -236,8 +236,6 @@ class DeviceTracker:
         """``T_cam_head`` from the device's own view of the head, the rig's view of the
         device's tag body, or both fused, with its source."""
         own = None if head is None else PoseEstimate(head.T_world_body, head.cov)
-        if self.link is None:
-            return (None, "none") if own is None else (own.T, "own")
         pose, source = self.link.pose(own, t_s)
         return (None if pose is None else pose.T), source
 
