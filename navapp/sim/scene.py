@@ -24,7 +24,14 @@ import numpy as np
 from navapp.anatomy.digitize import DigitizationStep
 from navapp.coilmesh import MeshPart, figure8_coil
 from navapp.config import BodySpec, CameraModel, Rig, TagSpec
-from navapp.geometry import inv_T, look_at_T_world_cam, make_T, so3_exp
+from navapp.geometry import (
+    inv_T,
+    look_at_T_world_cam,
+    make_T,
+    project_points,
+    so3_exp,
+    transform_points,
+)
 from navapp.sim.bodies import HeadModel, place_head_tag, stylus
 from navapp.sim.digitization import DigitizationScript, PoseChooser, ViewCamera, parked_pose
 from navapp.sim.events import CameraEvent, EventSchedule
@@ -402,23 +409,32 @@ class SimScene:
         c = self._cameras[i]
         if self.clocks.synchronized:
             return self._frame_scene(frame, self.state(frame).timestamp_s)
-        return self._frame_scene(frame, self.clocks.camera_time_s(frame, i), c.row_time_s, c.height)
+        return self._frame_scene(frame, self.clocks.camera_time_s(frame, i), c.row_time_s, c)
 
     def _frame_scene(
         self,
         frame: int,
         t_row0_s: float,
         row_time_s: float = 0.0,
-        rows: int = 0,
+        cam: CameraModel | None = None,
         *,
         skip_bodies: tuple[str, ...] = (),
         hidden_tags: tuple[int, ...] = (),
     ) -> FrameScene:
-        """The scene at ``t_row0_s``; under a rolling shutter the meshes are posed at the
-        middle row's time and the tags row by row (``RollingShutter``). ``skip_bodies``
-        are left out (a handheld in its own view), ``hidden_tags`` not drawn (covered)."""
-        t_s = t_row0_s + row_time_s * rows / 2
+        """The scene at ``t_row0_s``; under a rolling shutter (``cam``'s rows) the tags are
+        posed row by row (``RollingShutter``) and each body's meshes at the time of the row
+        its tags are seen on (``_body_row_times_s``): posed at the middle row's time, a
+        moving coil's mount plate, 0.5 mm under its tag, moved up to a millimetre against
+        the tag and hid it (on ``unsync``, 6 frames of a move the synchronized twin saw).
+        ``skip_bodies`` are left out (a handheld in its own view), ``hidden_tags`` not
+        drawn (covered)."""
+        t_s = t_row0_s
+        body_t_s: dict[str, float] = {}
+        if cam is not None and row_time_s > 0:
+            t_s = t_row0_s + row_time_s * cam.height / 2
+            body_t_s = self._body_row_times_s(cam, t_row0_s, row_time_s, self.poses_at(t_s))
         poses = self.poses_at(t_s)
+        poses.update({n: self._bodies[n].T_world_body(t) for n, t in body_t_s.items()})
         li = self.params.lighting
         exp_s = self.params.sensor.motion_blur_exposure_s
         shutter = None
@@ -464,6 +480,24 @@ class SimScene:
                 )
         face_dn = np.concatenate(colours).astype(np.float32)
         return FrameScene(frame, parts, face_dn, tags, poses["head"][:3, 3].copy())
+
+    def _body_row_times_s(
+        self, cam: CameraModel, t_row0_s: float, row_time_s: float, poses: dict[str, Array]
+    ) -> dict[str, float]:
+        """When ``cam``'s rolling shutter exposed the row of each body's tags' mean centre
+        (posed at ``poses``), clipped to the image's rows."""
+        T_cam_world = inv_T(cam.T_world_cam)
+        out = {}
+        for name, body in self._bodies.items():
+            if not body.tags:
+                continue
+            centres = np.array([(poses[name] @ t.T_body_tag)[:3, 3] for t in body.tags])
+            p_cam = transform_points(T_cam_world, centres.mean(axis=0)[None])[0]
+            if p_cam[2] <= 0:
+                continue
+            v = float(project_points(cam.K, cam.dist, np.eye(4), p_cam[None])[0, 1])
+            out[name] = t_row0_s + row_time_s * float(np.clip(v, 0.0, cam.height - 1))
+        return out
 
     def _layouts(self, frame: int) -> tuple[dict[str, FrameScene], dict[str, CameraLayout]]:
         if self._cache is not None and self._cache[0] == frame:
