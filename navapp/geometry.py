@@ -59,6 +59,20 @@ def so3_exp(w: Array) -> Array:
     return np.eye(3) + np.sin(theta) / theta * K + (1.0 - np.cos(theta)) / theta**2 * K @ K
 
 
+def so3_exp_batch(w: Array) -> Array:
+    """Rotation matrices (n, 3, 3) of rotation vectors (n, 3), as ``so3_exp`` each."""
+    w = np.asarray(w, dtype=float).reshape(-1, 3)
+    theta = np.linalg.norm(w, axis=1)
+    K = np.zeros((len(w), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    small = theta < 1e-9
+    t = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0, np.sin(t) / t)
+    b = np.where(small, 0.5, (1.0 - np.cos(t)) / t**2)
+    return np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
+
+
 def so3_log(R: Array) -> Array:
     """Rotation vector of a rotation matrix; exact near 0, robust near pi."""
     R = np.asarray(R, dtype=float)

@@ -90,7 +90,7 @@ class Placement:
 
 
 @dataclass
-class _Problem:
+class CornerProblem:
     """All corner observations of one body, flattened across cameras.
 
     Per point: its body-frame position, its pixel, its camera's pose and
@@ -134,12 +134,12 @@ def _placement(body: BodySpec, placements: list[Placement] | None, i: int, tag_i
     return next(t.T_body_tag for t in body.tags if t.id == tag_id)
 
 
-def _build(
+def corner_problem(
     body: BodySpec,
     views: list[TagView],
     cameras: dict[str, CameraModel],
     placements: list[Placement] | None = None,
-) -> _Problem:
+) -> CornerProblem:
     """``placements``: per view, where its tag was in the body at the fit's time (a view
     taken earlier or later by a free-running camera sees the moving body elsewhere,
     ``navapp.tracking.motion``); None: the rig's ``T_body_tag``."""
@@ -163,7 +163,7 @@ def _build(
         sigma = v.corner_sigma_px if v.corner_sigma_px else CORNER_SIGMA_PX
         wr.append(np.full(8, (CORNER_SIGMA_PX / max(sigma, 1e-3)) ** 2))
     intr_all = np.concatenate(intr)
-    return _Problem(
+    return CornerProblem(
         np.concatenate(pts),
         np.concatenate(px),
         np.concatenate(R_cw),
@@ -176,46 +176,52 @@ def _build(
     )
 
 
-def _huber_weights(r: np.ndarray, k: float, wr: np.ndarray) -> np.ndarray:
+def huber_weights(r: np.ndarray, k: float, wr: np.ndarray) -> np.ndarray:
     """IRLS weights per residual: Huber on each corner's pixel error, times the view weight."""
     e = np.sqrt(r[0::2] ** 2 + r[1::2] ** 2)
     w = np.where(e <= k, 1.0, k / np.maximum(e, 1e-12))
     return np.repeat(w, 2) * wr
 
 
-def _robust_cost(r: np.ndarray, k: float, wr: np.ndarray) -> float:
+def robust_cost(r: np.ndarray, k: float, wr: np.ndarray) -> float:
     e = np.sqrt(r[0::2] ** 2 + r[1::2] ** 2)
     return float(np.sum(wr[0::2] * np.where(e <= k, 0.5 * e**2, k * (e - 0.5 * k))))
 
 
-def _jacobian(prob: _Problem, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _jacobian(prob: CornerProblem, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Residuals (2n,) and their Jacobian (2n, 6) in the right perturbation.
 
     With T @ exp([w, v]) a body point p moves by R (w x p + v), so in the camera
     d p_cam / d w = -R_cam_body [p]_x and d p_cam / d v = R_cam_body.
     """
-    R_wb = T[:3, :3]
     p_cam = prob.p_cam(T)
     uv, J_pc = project_cam_points_with_jacobian(*prob.intr, p_cam)
-    R_cb = prob.R_cw @ R_wb  # (n, 3, 3)
-    p = prob.pts_body
-    # R (w x p) = -R [p]_x w, so the rotation columns are R (e_k x p) for k = x, y, z.
-    ex = np.stack([np.zeros(len(p)), -p[:, 2], p[:, 1]], -1)
-    ey = np.stack([p[:, 2], np.zeros(len(p)), -p[:, 0]], -1)
-    ez = np.stack([-p[:, 1], p[:, 0], np.zeros(len(p))], -1)
-    d_rot = np.einsum("nij,nkj->nik", R_cb, np.stack([ex, ey, ez], axis=1))
-    J = np.concatenate([J_pc @ d_rot, J_pc @ R_cb], axis=2)  # (n, 2, 6)
+    J = J_pc @ point_jacobian(prob.R_cw @ T[:3, :3], prob.pts_body)  # (n, 2, 6)
     return (uv - prob.px).ravel(), J.reshape(-1, 6)
 
 
-def _refine(prob: _Problem, T0: np.ndarray, iters: int = 20) -> tuple[np.ndarray, np.ndarray]:
+def point_jacobian(R_cb: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """d p_cam / d [w, v] (n, 3, 6) of body points p (n, 3) under the right perturbation,
+    ``R_cb`` (n, 3, 3) each point's camera-from-body rotation."""
+    # R (w x p) = -R [p]_x w, so the rotation columns are R (e_k x p) for k = x, y, z.
+    cross = np.zeros((len(p), 3, 3))  # column k: e_k x p
+    cross[:, 1, 0], cross[:, 2, 0] = -p[:, 2], p[:, 1]
+    cross[:, 0, 1], cross[:, 2, 1] = p[:, 2], -p[:, 0]
+    cross[:, 0, 2], cross[:, 1, 2] = -p[:, 1], p[:, 0]
+    out = np.empty((len(p), 3, 6))
+    out[:, :, :3] = R_cb @ cross
+    out[:, :, 3:] = R_cb
+    return out
+
+
+def _refine(prob: CornerProblem, T0: np.ndarray, iters: int = 20) -> tuple[np.ndarray, np.ndarray]:
     """Levenberg-Marquardt with Huber IRLS; returns the pose and the weighted normal matrix."""
     T = T0
     lam = 1e-4
     r, J = _jacobian(prob, T)
-    cost = _robust_cost(r, HUBER_PX, prob.wr)
+    cost = robust_cost(r, HUBER_PX, prob.wr)
     for _ in range(iters):
-        w = _huber_weights(r, HUBER_PX, prob.wr)
+        w = huber_weights(r, HUBER_PX, prob.wr)
         H = J.T @ (w[:, None] * J)
         g = J.T @ (w * r)
         improved = False
@@ -227,7 +233,7 @@ def _refine(prob: _Problem, T0: np.ndarray, iters: int = 20) -> tuple[np.ndarray
                 continue
             T_new = right_perturb(T, step)
             r_new, J_new = _jacobian(prob, T_new)
-            cost_new = _robust_cost(r_new, HUBER_PX, prob.wr)
+            cost_new = robust_cost(r_new, HUBER_PX, prob.wr)
             if cost_new <= cost:
                 T, cost, r, J = T_new, cost_new, r_new, J_new
                 lam = max(lam / 10, 1e-9)
@@ -237,11 +243,11 @@ def _refine(prob: _Problem, T0: np.ndarray, iters: int = 20) -> tuple[np.ndarray
         # Converged: the step moves no corner by more than ~1e-4 px.
         if not improved or np.abs(step).max() < 1e-8:
             break
-    w = _huber_weights(r, HUBER_PX, prob.wr)
+    w = huber_weights(r, HUBER_PX, prob.wr)
     return T, J.T @ (w[:, None] * J)
 
 
-def _view_rms(prob: _Problem, T: np.ndarray) -> np.ndarray:
+def _view_rms(prob: CornerProblem, T: np.ndarray) -> np.ndarray:
     r = prob.residuals(T)
     g = prob.group_index()
     n = len(prob.views)
@@ -279,13 +285,13 @@ def candidates_from_views(
     return out
 
 
-def _subproblem(prob: _Problem, body: BodySpec, keep: list[int], cameras) -> _Problem:
+def _subproblem(prob: CornerProblem, body: BodySpec, keep: list[int], cameras) -> CornerProblem:
     placements = None if prob.placements is None else [prob.placements[i] for i in keep]
-    return _build(body, [prob.views[i] for i in keep], cameras, placements)
+    return corner_problem(body, [prob.views[i] for i in keep], cameras, placements)
 
 
 def _start(
-    prob: _Problem, cands: list[np.ndarray], T_prior: np.ndarray | None
+    prob: CornerProblem, cands: list[np.ndarray], T_prior: np.ndarray | None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Refined pose from the best candidate; with a prior, settle a planar ambiguity by it.
 
@@ -295,13 +301,13 @@ def _start(
     allows, and of those the one nearest the previous pose is kept.
     """
     costs = np.array(
-        [_robust_cost(r, HUBER_PX, prob.wr) for r in prob.residuals_batch(np.array(cands))]
+        [robust_cost(r, HUBER_PX, prob.wr) for r in prob.residuals_batch(np.array(cands))]
     )
     order = np.argsort(costs)
     T_best, H_best = _refine(prob, cands[order[0]])
     if T_prior is None:
         return T_best, H_best
-    branches = [(T_best, _robust_cost(prob.residuals(T_best), HUBER_PX, prob.wr), H_best)]
+    branches = [(T_best, robust_cost(prob.residuals(T_best), HUBER_PX, prob.wr), H_best)]
     # The previous pose always gets refined (its raw cost says little after motion);
     # other candidates only if they are nearly as good as the best.
     limit = AMBIGUOUS_COST_RATIO * max(costs[order[0]], 1e-6)
@@ -311,7 +317,7 @@ def _start(
         if min(gaps) < np.radians(BRANCH_DEG):
             continue
         T_i, H_i = _refine(prob, C)
-        branches.append((T_i, _robust_cost(prob.residuals(T_i), HUBER_PX, prob.wr), H_i))
+        branches.append((T_i, robust_cost(prob.residuals(T_i), HUBER_PX, prob.wr), H_i))
     if len(branches) == 1:
         return T_best, H_best
     n = len(prob.px)
@@ -344,7 +350,7 @@ def fuse_joint(
     if not views:
         return None
     rejected: list[tuple[str, int, str]] = []
-    prob = _build(body, views, cameras, placements)
+    prob = corner_problem(body, views, cameras, placements)
     cands = candidates_from_views(body, views, cameras, placements)
     if T_prior is not None:
         cands.append(T_prior)
@@ -437,7 +443,7 @@ def fuse_paper(
     cov[3:, 3:] = R.T @ np.linalg.inv(info) @ R
     spread = [np.linalg.norm(so3_log(R.T @ Ri)) for Ri in Rs]
     cov[:3, :3] = np.eye(3) * max(float(np.mean(np.square(spread))), 1e-8)
-    prob = _build(body, views, cameras, placements)
+    prob = corner_problem(body, views, cameras, placements)
     r = prob.residuals(T_world_body)
     return BodyPose(
         body=body.name,

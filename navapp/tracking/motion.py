@@ -135,6 +135,15 @@ class BodyMotion:
         self._P[:6, :6] = self._N[:6, :6] = R
         self._P[6:, 6:] = np.diag(INITIAL_TWIST_SIGMA**2)
 
+    def twist_prior(self, t_s: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """The filter's twist predicted to ``t_s`` and its 6x6 covariance, or None (nothing
+        known, or older than ``MAX_GAP_S``): the prior of ``tracking.window``'s fit."""
+        if self._t_s is None or t_s - self._t_s > MAX_GAP_S:
+            return None
+        dt = max(t_s - self._t_s, 0.0)
+        P_xx = self._P[6:, 6:] + np.diag(self.q * dt)
+        return self._x.copy(), 0.5 * (P_xx + P_xx.T)
+
     def twist_at(self, t_s: float) -> np.ndarray | None:
         """Body-frame twist [w (rad/s), v (m/s)] at ``t_s`` (constant velocity), or None:
         nothing known yet, or no more than a still body's filtered noise would show (99 %

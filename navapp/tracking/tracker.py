@@ -23,6 +23,7 @@ from navapp.tracking.detect import Roi, TagDetection, TagDetector, make_detector
 from navapp.tracking.motion import BodyMotion, placements, view_offsets_s
 from navapp.tracking.refine import refine_view
 from navapp.tracking.tag_pose import TagView, estimate_tag_pose
+from navapp.tracking.window import BodyWindow
 
 FACING_LIMIT_DEG = 85.0  # tags seen more edge-on than this are not searched for
 ROI_MARGIN_FRAC = 0.6  # window margin around a predicted tag, as a fraction of its size
@@ -147,6 +148,8 @@ class Tracker:
         self.lost_frames: dict[str, int] = dict.fromkeys(rig.bodies, 10**9)
         # Each body's recent motion: views of free-running cameras are propagated by it.
         self.motion = {b: BodyMotion() for b in rig.bodies}
+        # ...and its last frame sets' corners, to fit its pose and twist together.
+        self.windows = {b: BodyWindow() for b in rig.bodies}
         self.refine = refine
         self._refine_bodies: set[str] = set(rig.bodies)
         self._frames_seen = 0
@@ -157,6 +160,8 @@ class Tracker:
         self.lost_frames = dict.fromkeys(self.rig.bodies, 10**9)
         for m in self.motion.values():
             m.reset()
+        for w in self.windows.values():
+            w.reset()
 
     def _placements(
         self,
@@ -164,16 +169,17 @@ class Tracker:
         views: list[TagView],
         timestamp_s: float,
         capture_times_s: dict[str, float] | None,
-    ) -> tuple[list[Placement] | None, float, np.ndarray | None]:
+    ) -> tuple[list[Placement] | None, float, np.ndarray | None, np.ndarray | None]:
         """Where each view's tag was in the body at ``timestamp_s`` (``tracking.motion``;
         None when every view was taken then, or the body's motion is not known), the
-        views' mean offset from it (s) and the twist they were propagated by."""
+        views' mean offset from it (s), the twist they were propagated by and each
+        corner's offset (s, (n_views, 4); None when all are 0)."""
         offsets = view_offsets_s(views, self.cameras, timestamp_s, capture_times_s)
         if not np.any(offsets):
-            return None, 0.0, None
+            return None, 0.0, None, None
         twist = self.motion[body].twist_at(timestamp_s)
         tags = [self.tag_index[v.tag_id][1] for v in views]
-        return placements(tags, offsets, twist), float(np.mean(offsets)), twist
+        return placements(tags, offsets, twist), float(np.mean(offsets)), twist, offsets
 
     def _search_plan(self) -> dict[str, SearchPlan]:
         """Per camera: the full frame or windows to search, and coasting windows.
@@ -278,10 +284,17 @@ class Tracker:
             if not views:
                 bodies[name] = None
                 continue
-            placed, mean_offset, twist = self._placements(name, views, timestamp_s, capture_times_s)
+            placed, mean_offset, twist, offsets = self._placements(
+                name, views, timestamp_s, capture_times_s
+            )
             propagated[name] = (mean_offset, twist)
             if self.fusion == "joint":
                 bodies[name] = fuse_joint(spec, views, self.cameras, self.last.get(name), placed)
+                if offsets is not None:  # free-running cameras: pose and twist together
+                    prior = self.motion[name].twist_prior(timestamp_s)
+                    bodies[name], _ = self.windows[name].update(
+                        spec, views, self.cameras, timestamp_s, offsets, bodies[name], prior
+                    )
             else:
                 bodies[name] = fuse_paper(spec, views, self.cameras, placed)
             pose = bodies[name]

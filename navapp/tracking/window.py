@@ -1,0 +1,305 @@
+"""A moving body's pose at the frame set's time and its twist, fitted together from the
+corners of its last few frame sets, each corner at its own capture time.
+
+Why: propagating views by a twist filtered from the body's own fused poses
+(``tracking.motion``) lags a start and knows nothing of a body just found again mid-move,
+which then sits 1-2 mm off for several frames, and a view the unpropagated fit cannot
+reconcile with the others is rejected as an outlier. Free-running cameras see the body
+at different instants, so the images themselves measure its motion: two views a few
+milliseconds apart within one frame set, or the corners of the previous frame sets.
+
+Model (continuous time, constant twist over the window): ``T(t) = T_ref @ Exp(xi (t -
+t_ref))``, ``Exp`` as in ``tracking.motion``, xi the body-frame twist [w (rad/s), v
+(m/s)]. A corner seen at ``t_k`` (its camera's capture time plus its row's) projects
+``T_cam_world @ T(t_k) @ p_k``. The 12 unknowns are fitted to every corner of the last
+``WINDOW_FRAME_SETS`` frame sets (none older than ``WINDOW_MAX_AGE_S``) by Levenberg-
+Marquardt with ``body_pose``'s Huber loss and corner weights, with the body's filtered
+twist (``BodyMotion.twist_prior``) as a Gaussian prior on xi: it holds the directions
+the images leave open (a single oblique view's depth) and hardly weighs on the rest. The
+covariance comes from the Jacobian. A body whose fitted twist is within its own noise
+(99 %) is still: its per-frame fit stands, untouched.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from navapp.config import BodySpec, CameraModel
+from navapp.geometry import project_cam_points_with_jacobian, so3_exp_batch
+from navapp.tracking.body_pose import (
+    CORNER_SIGMA_PX,
+    HUBER_PX,
+    OUTLIER_FACTOR,
+    OUTLIER_MIN_PX,
+    BodyPose,
+    CornerProblem,
+    corner_problem,
+    huber_weights,
+    point_jacobian,
+    right_perturb,
+    robust_cost,
+)
+from navapp.tracking.tag_pose import TagView
+
+# Frame sets in a window (the current one included): two already give a body found again
+# a velocity; more average a single view's depth noise but a constant twist fits a hand's
+# acceleration (up to ~0.7 m/s^2) worse the longer the window.
+WINDOW_FRAME_SETS = 2
+# Frame sets older than this (s) are left out: over a longer gap the motion has changed.
+WINDOW_MAX_AGE_S = 0.12
+# The filter's twist covariance is multiplied by this before it serves as the prior: the
+# filter follows a start late, and its covariance, from poses, says too little of that.
+PRIOR_INFLATION = 4.0
+CHI2_6DOF_99 = 16.81  # a twist within this of zero (against its covariance) is noise
+LM_ITERATIONS = 6  # from the per-frame fit and the filter's twist, 2-4 steps converge
+
+
+@dataclass(frozen=True)
+class FrameCorners:
+    """One frame set's corners of one body: its views' fit problem (rig placements) and
+    the absolute time (s) each corner was seen."""
+
+    problem: CornerProblem
+    t_s: np.ndarray  # (n,)
+
+
+@dataclass(frozen=True)
+class WindowFit:
+    """The window's estimate at the reference time: pose, twist and 12x12 covariance
+    ([pose right perturbation, twist]), and which views it kept."""
+
+    T_world_body: np.ndarray
+    twist: np.ndarray
+    cov: np.ndarray
+    keep: list[np.ndarray]  # per frame set of the window, the kept view indices
+    residual_px: float  # RMS over the current frame set's kept corners
+
+    @property
+    def moving(self) -> bool:
+        """Is the twist more than its own noise (99 %)?"""
+        try:
+            chi2 = float(self.twist @ np.linalg.solve(self.cov[6:, 6:], self.twist))
+        except np.linalg.LinAlgError:
+            return False
+        return chi2 > CHI2_6DOF_99
+
+
+def _stack(frames: list[FrameCorners], t_ref_s: float) -> tuple:
+    """All frames' corners as one problem: body points, pixels, camera poses, intrinsics,
+    residual weights, each corner's time from ``t_ref_s``, and (frame, view) per corner."""
+    probs = [f.problem for f in frames]
+    intr = tuple(np.concatenate([p.intr[k] for p in probs]) for k in range(5))
+    frame_of = np.concatenate([np.full(len(p.px), i) for i, p in enumerate(probs)])
+    return (
+        np.concatenate([p.pts_body for p in probs]),
+        np.concatenate([p.px for p in probs]),
+        np.concatenate([p.R_cw for p in probs]),
+        np.concatenate([p.t_cw for p in probs]),
+        intr,
+        np.concatenate([p.wr for p in probs]),
+        np.concatenate([f.t_s for f in frames]) - t_ref_s,
+        frame_of,
+        np.concatenate([p.view_of_point for p in probs]),
+    )
+
+
+def _residuals(stacked: tuple, T: np.ndarray, twist: np.ndarray, with_jacobian: bool):
+    """Residuals (2n,) and, if asked, their Jacobian (2n, 12) in [pose perturbation, twist]."""
+    p, px, R_cw, t_cw, intr, _, dt, _, _ = stacked
+    R_dt = so3_exp_batch(twist[:3] * dt[:, None])
+    q = np.einsum("nij,nj->ni", R_dt, p) + twist[3:] * dt[:, None]  # in the body at t_ref
+    p_cam = np.einsum("nij,nj->ni", R_cw, q @ T[:3, :3].T + T[:3, 3]) + t_cw
+    uv, J_pc = project_cam_points_with_jacobian(*intr, p_cam)
+    r = (uv - px).ravel()
+    if not with_jacobian:
+        return r, None
+    R_cb = R_cw @ T[:3, :3]
+    J_pose = J_pc @ point_jacobian(R_cb, q)
+    # xi + d: q gains R_dt (d_w dt x p) + d_v dt (the right Jacobian of Exp taken as 1:
+    # |w dt| stays under ~0.3 rad, so only the step's length is a few % off, not the fit).
+    d_rot = point_jacobian(R_cb @ R_dt, p)[:, :, :3] * dt[:, None, None]
+    J_twist = J_pc @ np.concatenate([d_rot, R_cb * dt[:, None, None]], axis=2)
+    return r, np.concatenate([J_pose, J_twist], axis=2).reshape(-1, 12)
+
+
+def _solve(
+    stacked: tuple,
+    T0: np.ndarray,
+    twist0: np.ndarray,
+    prior: tuple[np.ndarray, np.ndarray] | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Levenberg-Marquardt on the robust cost plus the twist prior: pose, twist, the
+    normal matrix and the final residuals."""
+    wr = stacked[5]
+    H_prior = np.zeros((12, 12))
+    x_prior = np.zeros(6)
+    if prior is not None:
+        x_prior, P = prior
+        H_prior[6:, 6:] = CORNER_SIGMA_PX**2 * np.linalg.inv(PRIOR_INFLATION * P)
+
+    def cost(r: np.ndarray, twist: np.ndarray) -> float:
+        d = twist - x_prior
+        return robust_cost(r, HUBER_PX, wr) + 0.5 * float(d @ H_prior[6:, 6:] @ d)
+
+    T, twist, lam = T0, twist0.copy(), 1e-4
+    r, J = _residuals(stacked, T, twist, True)
+    c = cost(r, twist)
+    for _ in range(LM_ITERATIONS):
+        w = huber_weights(r, HUBER_PX, wr)
+        H = J.T @ (w[:, None] * J) + H_prior
+        g = J.T @ (w * r)
+        g[6:] += H_prior[6:, 6:] @ (twist - x_prior)
+        improved = False
+        for _ in range(6):
+            try:
+                step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g)
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            T_new, twist_new = right_perturb(T, step[:6]), twist + step[6:]
+            r_new, J_new = _residuals(stacked, T_new, twist_new, True)
+            c_new = cost(r_new, twist_new)
+            if c_new <= c:
+                T, twist, r, J, c = T_new, twist_new, r_new, J_new, c_new
+                lam = max(lam / 10, 1e-9)
+                improved = True
+                break
+            lam *= 10
+        if not improved or np.abs(step).max() < 1e-7:  # 0.1 um, 0.1 urad (per s)
+            break
+    w = huber_weights(r, HUBER_PX, wr)
+    return T, twist, J.T @ (w[:, None] * J) + H_prior, r
+
+
+def _view_rms(stacked: tuple, r: np.ndarray) -> dict[tuple[int, int], float]:
+    frame_of, view_of = stacked[7], stacked[8]
+    e2 = r[0::2] ** 2 + r[1::2] ** 2
+    out = {}
+    for key in set(zip(frame_of.tolist(), view_of.tolist(), strict=True)):
+        sel = (frame_of == key[0]) & (view_of == key[1])
+        out[key] = float(np.sqrt(np.mean(e2[sel])))
+    return out
+
+
+def _subset(frames: list[FrameCorners], keep: set[tuple[int, int]], body, cameras):
+    """Per frame set with a view in ``keep`` ((frame, view) pairs): its index, the kept
+    views' indices and its corners with only those."""
+    out = []
+    for i, f in enumerate(frames):
+        views = np.array([k for k in range(len(f.problem.views)) if (i, k) in keep], int)
+        if len(views):
+            out.append((i, views.tolist(), _kept(f, views, body, cameras)))
+    return out
+
+
+def fit_window(
+    body: BodySpec,
+    frames: list[FrameCorners],
+    cameras: dict[str, CameraModel],
+    t_ref_s: float,
+    T0: np.ndarray,
+    prior: tuple[np.ndarray, np.ndarray] | None,
+) -> WindowFit | None:
+    """The window's fit; ``frames``' last entry is the current frame set. A view that the
+    fit explains worse than ``body_pose``'s outlier limit is dropped and the fit redone
+    once. None when the current frame set keeps no view."""
+    twist0 = np.zeros(6) if prior is None else prior[0]
+    stacked = _stack(frames, t_ref_s)
+    T, twist, H, r = _solve(stacked, T0, twist0, prior)
+    rms = _view_rms(stacked, r)
+    limit = max(OUTLIER_MIN_PX, OUTLIER_FACTOR * float(np.median(list(rms.values()))))
+    keep = {k for k, e in rms.items() if e <= limit}
+    if len(keep) < len(rms):
+        sub = _subset(frames, keep, body, cameras)
+        if not sub or sub[-1][0] != len(frames) - 1:
+            return None
+        frames = [f for _, _, f in sub]
+        stacked = _stack(frames, t_ref_s)
+        T, twist, H, r = _solve(stacked, T, twist, prior)
+        kept = {i: views for i, views, _ in sub}
+    else:
+        kept = {i: list(range(len(f.problem.views))) for i, f in enumerate(frames)}
+    n = len(r)
+    dof = max(n - 12, 1)
+    factor = max(float(np.sum(stacked[5] * r * r)) / (CORNER_SIGMA_PX**2 * dof), 1.0)
+    try:
+        cov = CORNER_SIGMA_PX**2 * factor * np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        return None
+    current = np.repeat(stacked[7] == stacked[7].max(), 2)
+    rc = r[current]
+    residual = float(np.sqrt(np.mean(rc[0::2] ** 2 + rc[1::2] ** 2)))
+    keep_lists = [np.array(kept.get(i, []), int) for i in range(len(frames))]
+    return WindowFit(T, twist, 0.5 * (cov + cov.T), keep_lists, residual)
+
+
+class BodyWindow:
+    """One body's last frame sets of corners, and the window fit over them."""
+
+    def __init__(self, frame_sets: int = WINDOW_FRAME_SETS, max_age_s: float = WINDOW_MAX_AGE_S):
+        self.max_age_s = max_age_s
+        self._past: deque[FrameCorners] = deque(maxlen=frame_sets - 1)
+
+    def reset(self) -> None:
+        self._past.clear()
+
+    def update(
+        self,
+        body: BodySpec,
+        views: list[TagView],
+        cameras: dict[str, CameraModel],
+        t_ref_s: float,
+        offsets_s: np.ndarray,
+        pose: BodyPose | None,
+        prior: tuple[np.ndarray, np.ndarray] | None,
+    ) -> tuple[BodyPose | None, np.ndarray | None]:
+        """The body's pose at ``t_ref_s`` from this frame set's ``views`` (corner times
+        ``t_ref_s + offsets_s``) and the window's past ones, started from ``pose`` (the
+        per-frame fit, returned as it is for a still body), and the twist (None: still)."""
+        while self._past and t_ref_s - float(self._past[0].t_s.min()) > self.max_age_s:
+            self._past.popleft()
+        if pose is None:
+            return None, None
+        posed = [i for i, v in enumerate(views) if cameras[v.camera].T_world_cam is not None]
+        views = [views[i] for i in posed]
+        now = FrameCorners(
+            corner_problem(body, views, cameras), t_ref_s + offsets_s[posed].reshape(-1)
+        )
+        frames = [*self._past, now]
+        fit = fit_window(body, frames, cameras, t_ref_s, pose.T_world_body, prior)
+        if fit is None:
+            self._past.append(now)
+            return pose, None
+        used = [views[k] for k in fit.keep[-1]]
+        self._past.append(_kept(now, fit.keep[-1], body, cameras))
+        if not fit.moving:
+            return pose, None
+        kept = set(fit.keep[-1].tolist())
+        rejected = tuple(
+            (v.camera, v.tag_id, "inconsistent with the body's motion over the window")
+            for k, v in enumerate(views)
+            if k not in kept
+        )
+        moved = replace(
+            pose,
+            T_world_body=fit.T_world_body,
+            cov=fit.cov[:6, :6],
+            residual_px=fit.residual_px,
+            cameras=tuple(sorted({v.camera for v in used})),
+            tags=tuple(sorted({v.tag_id for v in used})),
+            n_views=len(used),
+            rejected=rejected,
+        )
+        return moved, fit.twist
+
+
+def _kept(fc: FrameCorners, keep: np.ndarray, body, cameras) -> FrameCorners:
+    """``fc`` with only the views ``keep``."""
+    if len(keep) == len(fc.problem.views):
+        return fc
+    views = [fc.problem.views[k] for k in keep]
+    t = np.concatenate([fc.t_s[fc.problem.view_of_point == k] for k in keep])
+    return FrameCorners(corner_problem(body, views, cameras), t)
