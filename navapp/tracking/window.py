@@ -15,7 +15,8 @@ t_ref))``, ``Exp`` as in ``tracking.motion``, xi the body-frame twist [w (rad/s)
 ``WINDOW_FRAME_SETS`` frame sets (none older than ``WINDOW_MAX_AGE_S``) by Levenberg-
 Marquardt with ``body_pose``'s Huber loss and corner weights, with the body's filtered
 twist (``BodyMotion.twist_prior``) as a Gaussian prior on xi: it holds the directions
-the images leave open (a single oblique view's depth) and hardly weighs on the rest. The
+the images leave open and hardly weighs on the rest (on ``unsync``, scaling its
+covariance by 1 to 1e6 changed no figure in the third decimal). The
 covariance comes from the Jacobian. A body whose fitted twist is within its own noise
 (99 %) is still: its per-frame fit stands, untouched.
 """
@@ -44,17 +45,22 @@ from navapp.tracking.body_pose import (
 )
 from navapp.tracking.tag_pose import TagView
 
-# Frame sets in a window (the current one included): two already give a body found again
-# a velocity; more average a single view's depth noise but a constant twist fits a hand's
-# acceleration (up to ~0.7 m/s^2) worse the longer the window.
+# Frame sets in a window (the current one included). Two give a body found again its
+# velocity from its second frame set; three fit a coil turning at 2 rad/s and slowing
+# down worse than its corner noise (0.7-1.1 px RMS against 0.1-0.2): on ``unsync``
+# (seed 1) a +20 mm point in motion of 0.135 / 0.360 mm (median / p95) against 0.071 /
+# 0.209 mm with two.
 WINDOW_FRAME_SETS = 2
 # Frame sets older than this (s) are left out: over a longer gap the motion has changed.
 WINDOW_MAX_AGE_S = 0.12
-# The filter's twist covariance is multiplied by this before it serves as the prior: the
-# filter follows a start late, and its covariance, from poses, says too little of that.
-PRIOR_INFLATION = 4.0
+# How fast a hand may move a body (rad/s, m/s, 1 sigma): the prior of a body whose
+# filter knows nothing (just found), so that a twist the images cannot tell (one view at
+# one instant) stays within it rather than anywhere.
+HAND_TWIST_SIGMA = np.array([1.0, 1.0, 1.0, 0.1, 0.1, 0.1])
 CHI2_6DOF_99 = 16.81  # a twist within this of zero (against its covariance) is noise
-LM_ITERATIONS = 6  # from the per-frame fit and the filter's twist, 2-4 steps converge
+# From the per-frame fit and the filter's twist it converges fast: on unsync 2 iterations
+# gave the same figures as 6.
+LM_ITERATIONS = 3
 
 
 @dataclass(frozen=True)
@@ -76,6 +82,11 @@ class WindowFit:
     cov: np.ndarray
     keep: list[np.ndarray]  # per frame set of the window, the kept view indices
     residual_px: float  # RMS over the current frame set's kept corners
+
+    @property
+    def motion_unknown(self) -> bool:
+        """Did the images leave the twist about as open as the hand prior had it?"""
+        return bool(np.any(np.sqrt(np.diag(self.cov[6:, 6:])) > 0.5 * HAND_TWIST_SIGMA))
 
     @property
     def moving(self) -> bool:
@@ -138,7 +149,7 @@ def _solve(
     x_prior = np.zeros(6)
     if prior is not None:
         x_prior, P = prior
-        H_prior[6:, 6:] = CORNER_SIGMA_PX**2 * np.linalg.inv(PRIOR_INFLATION * P)
+        H_prior[6:, 6:] = CORNER_SIGMA_PX**2 * np.linalg.inv(P)
 
     def cost(r: np.ndarray, twist: np.ndarray) -> float:
         d = twist - x_prior
@@ -269,6 +280,8 @@ class BodyWindow:
             corner_problem(body, views, cameras), t_ref_s + offsets_s[posed].reshape(-1)
         )
         frames = [*self._past, now]
+        if prior is None:
+            prior = (np.zeros(6), np.diag(HAND_TWIST_SIGMA**2))
         fit = fit_window(body, frames, cameras, t_ref_s, pose.T_world_body, prior)
         if fit is None:
             self._past.append(now)
@@ -276,6 +289,9 @@ class BodyWindow:
         used = [views[k] for k in fit.keep[-1]]
         self._past.append(_kept(now, fit.keep[-1], body, cameras))
         if not fit.moving:
+            if fit.motion_unknown:  # seen dt after t_ref, moving at an unknown twist
+                dt = float(np.mean(offsets_s[posed]))
+                pose = replace(pose, cov=pose.cov + dt**2 * fit.cov[6:, 6:])
             return pose, None
         kept = set(fit.keep[-1].tolist())
         rejected = tuple(
