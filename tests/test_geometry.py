@@ -21,6 +21,7 @@ from navapp.geometry import (
     rotation_error_deg,
     rvec_tvec_to_T,
     so3_exp,
+    so3_exp_batch,
     so3_log,
     tag_corners_tag,
     transform_points,
@@ -69,6 +70,14 @@ def test_so3_log_inverts_exp(w):
     if angle > np.pi - 1e-3:  # the log is unique only below pi
         w = w / angle * (np.pi - 1e-3)
     np.testing.assert_allclose(so3_log(so3_exp(w)), w, atol=1e-7)
+
+
+@given(st.lists(rotvec, min_size=1, max_size=5))
+def test_so3_exp_batch_is_so3_exp_of_each(ws):
+    ws = [*ws, np.zeros(3), np.full(3, 1e-12)]  # and the small-angle branch
+    R = so3_exp_batch(np.array(ws))
+    for w, R_i in zip(ws, R, strict=True):
+        np.testing.assert_allclose(R_i, so3_exp(w), atol=1e-12)
 
 
 @given(rotvec)

@@ -8,6 +8,7 @@ import numpy as np
 
 from navapp.config import CameraModel
 from navapp.geometry import make_T
+from navapp.sim import SimScene
 from navapp.sim.presets import get_params
 from navapp.sim.render import CameraRenderer, FrameScene, RollingShutter, TagInstance, tag_texture
 
@@ -85,3 +86,15 @@ def test_a_global_shutter_tag_has_upright_edges():
     rows = range(int(corners[0, 1]) + 6, int(corners[3, 1]) - 5)
     edge = _left_edge(img, rows, corners[0, 0])
     assert np.ptp(edge) < 0.5
+
+
+def test_a_moving_coil_mount_does_not_hide_its_own_tag():
+    # unsync, seed 1, frames 126-130: the coil moves at 60-110 mm/s; its meshes posed at
+    # the middle row's time hid its tag (0.5 mm above its mount plate) from cam0 and cam1,
+    # which the synchronized twin saw whole. Posed at the tag's own row, they do not.
+    for preset in ("unsync", "unsync-sync"):
+        with SimScene(preset, 1, image_scale=0.5) as sc:
+            coil_tag = sc.rig.bodies["coil"].tags[0].id
+            for f in (126, 128, 130):
+                for cam in sc.truth(f).values():
+                    assert cam.tags[coil_tag].visible_fraction > 0.95, (preset, f, cam.camera)
