@@ -11,14 +11,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from navapp.geometry import inv_T, project_points, tag_corners_tag, transform_points
+from navapp.geometry import inv_T, transform_points
 from navapp.sim import SimScene
-from navapp.sim.detections import visible_tag_corners
+from navapp.sim.detections import rolling_shutter_result
 from navapp.tracking.body_pose import BodyPose
-from navapp.tracking.detect import TagDetection
 from navapp.tracking.motion import BodyMotion, placements, view_offsets_s
-from navapp.tracking.tag_pose import estimate_tag_pose
-from navapp.tracking.tracker import CameraResult, Tracker
+from navapp.tracking.tracker import Tracker
 
 POINT_20MM = np.array([0.0, 0.0, 0.02])
 
@@ -27,26 +25,6 @@ POINT_20MM = np.array([0.0, 0.0, 0.02])
 def scene():
     with SimScene("unsync", 1, image_scale=0.5) as sc:
         yield sc
-
-
-def _camera_result(scene, cam, t_row0, rng) -> CameraResult:
-    """Every tag this camera sees, each corner where it was when its own row was exposed."""
-    T_cw = inv_T(cam.T_world_cam)
-    dets, views = [], []
-    for tag, _, uv in visible_tag_corners(cam, T_cw, scene.poses_at(t_row0), scene.rig.bodies):
-        body = next(n for n, b in scene.rig.bodies.items() if tag in b.tags)
-        corners_tag = tag_corners_tag(tag.size_m)
-        for k in range(4):
-            for _ in range(3):  # the row a corner lands on is the one exposed while it is there
-                T_world_body = scene.poses_at(t_row0 + cam.row_time_s * uv[k, 1])[body]
-                T_cam_tag = T_cw @ T_world_body @ tag.T_body_tag
-                uv[k] = project_points(cam.K, cam.dist, T_cam_tag, corners_tag[k : k + 1])[0]
-        uv = uv + rng.normal(0.0, 0.05, uv.shape)
-        dets.append(TagDetection(tag.id, uv, 0, 80.0))
-        v = estimate_tag_pose(cam.name, tag.id, uv, tag.size_m, cam.K, cam.dist)
-        if v is not None:
-            views.append(v)
-    return CameraResult(cam.name, tuple(dets), tuple(views), "full")
 
 
 def _errors_mm(scene, frames, compensate: bool) -> list[float]:
@@ -58,7 +36,10 @@ def _errors_mm(scene, frames, compensate: bool) -> list[float]:
     errs = []
     for f in frames:
         times = scene.camera_times_s(f)
-        cams = {c.name: _camera_result(scene, c, times[c.name], rng) for c in scene.rig.cameras}
+        cams = {
+            c.name: rolling_shutter_result(c, scene.poses_at, scene.rig.bodies, times[c.name], rng)
+            for c in scene.rig.cameras
+        }
         ts = scene.state(f).timestamp_s
         res = tracker.fuse(f, ts, cams, times if compensate else None)
         T_wh, T_wc = res.T_world("head"), res.T_world("coil")
@@ -96,7 +77,7 @@ def test_compensation_reduces_the_error_in_motion(scene):
 def test_no_offsets_or_no_velocity_leave_the_fit_alone(scene):
     cam = scene.rig.cameras[0]
     rng = np.random.default_rng(3)
-    views = list(_camera_result(scene, cam, 0.5, rng).views)
+    views = list(rolling_shutter_result(cam, scene.poses_at, scene.rig.bodies, 0.5, rng).views)
     tags = [
         next(t for b in scene.rig.bodies.values() for t in b.tags if t.id == v.tag_id)
         for v in views

@@ -11,14 +11,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from navapp.geometry import inv_T, make_T, project_points, so3_exp, tag_corners_tag
+from navapp.geometry import make_T, so3_exp
 from navapp.sim import SimScene
-from navapp.sim.detections import visible_tag_corners
+from navapp.sim.detections import rolling_shutter_result
 from navapp.tracking.body_pose import fuse_joint
-from navapp.tracking.detect import TagDetection
 from navapp.tracking.motion import view_offsets_s
-from navapp.tracking.tag_pose import estimate_tag_pose
-from navapp.tracking.tracker import CameraResult, Tracker
+from navapp.tracking.tracker import Tracker
 from navapp.tracking.window import BodyWindow
 
 POINT_20MM = np.array([0.0, 0.0, 0.02])
@@ -50,32 +48,12 @@ class ConstantTwist:
         return {b: _moved(T, self.twists.get(b, np.zeros(6)), t_s) for b, T in self.T0.items()}
 
 
-def _camera_result(rig, cam, motion, t_cam_s, rng, row_time_s) -> CameraResult:
-    """Every tag the camera sees, each corner where it was when its own row was exposed."""
-    T_cw = inv_T(cam.T_world_cam)
-    dets, views = [], []
-    for tag, _, uv in visible_tag_corners(cam, T_cw, motion.poses(t_cam_s), rig.bodies):
-        body = next(n for n, b in rig.bodies.items() if tag in b.tags)
-        corners_tag = tag_corners_tag(tag.size_m)
-        for k in range(4):
-            for _ in range(3):  # the row a corner lands on is the one exposed while it is there
-                T_world_body = motion.poses(t_cam_s + row_time_s * uv[k, 1])[body]
-                T_cam_tag = T_cw @ T_world_body @ tag.T_body_tag
-                uv[k] = project_points(cam.K, cam.dist, T_cam_tag, corners_tag[k : k + 1])[0]
-        uv = uv + rng.normal(0.0, 0.05, uv.shape)
-        dets.append(TagDetection(tag.id, uv, 0, 80.0))
-        v = estimate_tag_pose(cam.name, tag.id, uv, tag.size_m, cam.K, cam.dist)
-        if v is not None:
-            views.append(v)
-    return CameraResult(cam.name, tuple(dets), tuple(views), "full")
-
-
 def _frame(rig, motion, k: int, rng, offsets_s=OFFSETS_S):
     """Frame set ``k``: its time, each camera's capture time and its views."""
     t_ref = k / FPS
     times = {c.name: t_ref + off for c, off in zip(rig.cameras, offsets_s, strict=True)}
     cams = {
-        c.name: _camera_result(rig, c, motion, times[c.name], rng, c.row_time_s)
+        c.name: rolling_shutter_result(c, motion.poses, rig.bodies, times[c.name], rng)
         for c in rig.cameras
     }
     return t_ref, times, cams

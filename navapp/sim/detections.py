@@ -8,13 +8,15 @@ them (``geometry.project_points``, OpenCV's corner order and pixel convention).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
 import numpy as np
 
 from navapp.config import BodySpec, CameraModel, TagSpec
-from navapp.geometry import project_points, tag_corners_tag
+from navapp.geometry import inv_T, project_points, tag_corners_tag
 from navapp.tracking.detect import TagDetection
+from navapp.tracking.tag_pose import estimate_tag_pose
+from navapp.tracking.tracker import CameraResult
 
 FACING_MAX_DEG = 70.0  # farther from face-on than this, a detector rarely finds a tag
 MARGIN_PX = 5.0  # corners this far inside the image at least
@@ -54,6 +56,52 @@ def visible_tag_corners(
                 continue
             out.append((tag, T_cam_tag, uv))
     return out
+
+
+def rolling_shutter_corners(
+    cam: CameraModel,
+    T_cam_world: np.ndarray,
+    poses_at: Callable[[float], Mapping[str, np.ndarray]],
+    bodies: Mapping[str, BodySpec],
+    t_row0_s: float,
+) -> list[tuple[TagSpec, str, np.ndarray]]:
+    """Every tag the camera sees at ``t_row0_s`` (``visible_tag_corners``), with its body
+    and each corner where it was when its own row was exposed (row v at ``t_row0_s + v *
+    cam.row_time_s``, ``poses_at(t)`` the bodies' poses then): the row a corner lands on
+    is the one exposed while it is there, a fixed point found in three steps."""
+    out = []
+    for tag, _, uv in visible_tag_corners(cam, T_cam_world, poses_at(t_row0_s), bodies):
+        body = next(n for n, b in bodies.items() if tag in b.tags)
+        corners_tag = tag_corners_tag(tag.size_m)
+        for k in range(4):
+            for _ in range(3):
+                T_world_body = poses_at(t_row0_s + cam.row_time_s * uv[k, 1])[body]
+                T_cam_tag = T_cam_world @ T_world_body @ tag.T_body_tag
+                uv[k] = project_points(cam.K, cam.dist, T_cam_tag, corners_tag[k : k + 1])[0]
+        out.append((tag, body, uv))
+    return out
+
+
+def rolling_shutter_result(
+    cam: CameraModel,
+    poses_at: Callable[[float], Mapping[str, np.ndarray]],
+    bodies: Mapping[str, BodySpec],
+    t_row0_s: float,
+    rng: np.random.Generator,
+    noise_px: float = 0.05,
+) -> CameraResult:
+    """What the tracker's per-camera stage would give for a free-running rolling-shutter
+    camera: ``rolling_shutter_corners`` with ``noise_px`` of corner noise, each tag's
+    detection and its IPPE view."""
+    dets, views = [], []
+    T_cam_world = inv_T(cam.T_world_cam)
+    for tag, _, uv in rolling_shutter_corners(cam, T_cam_world, poses_at, bodies, t_row0_s):
+        uv = uv + rng.normal(0.0, noise_px, uv.shape)
+        dets.append(TagDetection(tag.id, uv, 0, 80.0))
+        v = estimate_tag_pose(cam.name, tag.id, uv, tag.size_m, cam.K, cam.dist)
+        if v is not None:
+            views.append(v)
+    return CameraResult(cam.name, tuple(dets), tuple(views), "full")
 
 
 def synthetic_detections(

@@ -13,7 +13,9 @@ translation v (m), both in the BODY frame ("right" perturbation), order [w, v].
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -214,16 +216,21 @@ def point_jacobian(R_cb: np.ndarray, p: np.ndarray) -> np.ndarray:
     return out
 
 
-def _refine(prob: CornerProblem, T0: np.ndarray, iters: int = 20) -> tuple[np.ndarray, np.ndarray]:
-    """Levenberg-Marquardt with Huber IRLS; returns the pose and the weighted normal matrix."""
-    T = T0
-    lam = 1e-4
-    r, J = _jacobian(prob, T)
-    cost = robust_cost(r, HUBER_PX, prob.wr)
+def levenberg_marquardt(
+    evaluate: Callable[[Any], tuple[np.ndarray, np.ndarray, float]],
+    normal: Callable[[Any, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
+    perturb: Callable[[Any, np.ndarray], Any],
+    x0: Any,
+    iters: int,
+    tol: float,
+) -> tuple[Any, np.ndarray, np.ndarray]:
+    """Levenberg-Marquardt: ``evaluate(x)`` -> residuals, Jacobian, cost; ``normal(x, r,
+    J)`` -> normal matrix and gradient (Huber IRLS weights, priors); ``perturb(x, step)``.
+    Stops when no step lowers the cost or the step is below ``tol``; returns x, r, J."""
+    x, lam = x0, 1e-4
+    r, J, cost = evaluate(x)
     for _ in range(iters):
-        w = huber_weights(r, HUBER_PX, prob.wr)
-        H = J.T @ (w[:, None] * J)
-        g = J.T @ (w * r)
+        H, g = normal(x, r, J)
         improved = False
         for _ in range(8):
             try:
@@ -231,18 +238,32 @@ def _refine(prob: CornerProblem, T0: np.ndarray, iters: int = 20) -> tuple[np.nd
             except np.linalg.LinAlgError:
                 lam *= 10
                 continue
-            T_new = right_perturb(T, step)
-            r_new, J_new = _jacobian(prob, T_new)
-            cost_new = robust_cost(r_new, HUBER_PX, prob.wr)
+            x_new = perturb(x, step)
+            r_new, J_new, cost_new = evaluate(x_new)
             if cost_new <= cost:
-                T, cost, r, J = T_new, cost_new, r_new, J_new
+                x, cost, r, J = x_new, cost_new, r_new, J_new
                 lam = max(lam / 10, 1e-9)
                 improved = True
                 break
             lam *= 10
-        # Converged: the step moves no corner by more than ~1e-4 px.
-        if not improved or np.abs(step).max() < 1e-8:
+        if not improved or np.abs(step).max() < tol:
             break
+    return x, r, J
+
+
+def _refine(prob: CornerProblem, T0: np.ndarray, iters: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    """Levenberg-Marquardt with Huber IRLS; returns the pose and the weighted normal matrix."""
+
+    def evaluate(T: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        r, J = _jacobian(prob, T)
+        return r, J, robust_cost(r, HUBER_PX, prob.wr)
+
+    def normal(_T: np.ndarray, r: np.ndarray, J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        w = huber_weights(r, HUBER_PX, prob.wr)
+        return J.T @ (w[:, None] * J), J.T @ (w * r)
+
+    # Converged: the step moves no corner by more than ~1e-4 px.
+    T, r, J = levenberg_marquardt(evaluate, normal, right_perturb, T0, iters, 1e-8)
     w = huber_weights(r, HUBER_PX, prob.wr)
     return T, J.T @ (w[:, None] * J)
 

@@ -39,6 +39,7 @@ from navapp.tracking.body_pose import (
     CornerProblem,
     corner_problem,
     huber_weights,
+    levenberg_marquardt,
     point_jacobian,
     right_perturb,
     robust_cost,
@@ -117,16 +118,14 @@ def _stack(frames: list[FrameCorners], t_ref_s: float) -> tuple:
     )
 
 
-def _residuals(stacked: tuple, T: np.ndarray, twist: np.ndarray, with_jacobian: bool):
-    """Residuals (2n,) and, if asked, their Jacobian (2n, 12) in [pose perturbation, twist]."""
+def _residuals(stacked: tuple, T: np.ndarray, twist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Residuals (2n,) and their Jacobian (2n, 12) in [pose perturbation, twist]."""
     p, px, R_cw, t_cw, intr, _, dt, _, _ = stacked
     R_dt = so3_exp_batch(twist[:3] * dt[:, None])
     q = np.einsum("nij,nj->ni", R_dt, p) + twist[3:] * dt[:, None]  # in the body at t_ref
     p_cam = np.einsum("nij,nj->ni", R_cw, q @ T[:3, :3].T + T[:3, 3]) + t_cw
     uv, J_pc = project_cam_points_with_jacobian(*intr, p_cam)
     r = (uv - px).ravel()
-    if not with_jacobian:
-        return r, None
     R_cb = R_cw @ T[:3, :3]
     J_pose = J_pc @ point_jacobian(R_cb, q)
     # xi + d: q gains R_dt (d_w dt x p) + d_v dt (the right Jacobian of Exp taken as 1:
@@ -151,38 +150,26 @@ def _solve(
         x_prior, P = prior
         H_prior[6:, 6:] = CORNER_SIGMA_PX**2 * np.linalg.inv(P)
 
-    def cost(r: np.ndarray, twist: np.ndarray) -> float:
-        d = twist - x_prior
-        return robust_cost(r, HUBER_PX, wr) + 0.5 * float(d @ H_prior[6:, 6:] @ d)
+    def evaluate(x: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray, float]:
+        r, J = _residuals(stacked, *x)
+        d = x[1] - x_prior
+        return r, J, robust_cost(r, HUBER_PX, wr) + 0.5 * float(d @ H_prior[6:, 6:] @ d)
 
-    T, twist, lam = T0, twist0.copy(), 1e-4
-    r, J = _residuals(stacked, T, twist, True)
-    c = cost(r, twist)
-    for _ in range(LM_ITERATIONS):
+    def normal(x, r: np.ndarray, J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         w = huber_weights(r, HUBER_PX, wr)
-        H = J.T @ (w[:, None] * J) + H_prior
         g = J.T @ (w * r)
-        g[6:] += H_prior[6:, 6:] @ (twist - x_prior)
-        improved = False
-        for _ in range(6):
-            try:
-                step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g)
-            except np.linalg.LinAlgError:
-                lam *= 10
-                continue
-            T_new, twist_new = right_perturb(T, step[:6]), twist + step[6:]
-            r_new, J_new = _residuals(stacked, T_new, twist_new, True)
-            c_new = cost(r_new, twist_new)
-            if c_new <= c:
-                T, twist, r, J, c = T_new, twist_new, r_new, J_new, c_new
-                lam = max(lam / 10, 1e-9)
-                improved = True
-                break
-            lam *= 10
-        if not improved or np.abs(step).max() < 1e-7:  # 0.1 um, 0.1 urad (per s)
-            break
-    w = huber_weights(r, HUBER_PX, wr)
-    return T, twist, J.T @ (w[:, None] * J) + H_prior, r
+        g[6:] += H_prior[6:, 6:] @ (x[1] - x_prior)
+        return J.T @ (w[:, None] * J) + H_prior, g
+
+    def perturb(x, step: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return right_perturb(x[0], step[:6]), x[1] + step[6:]
+
+    # 0.1 um, 0.1 urad (per s): far below the corner noise
+    (T, twist), r, J = levenberg_marquardt(
+        evaluate, normal, perturb, (T0, twist0.copy()), LM_ITERATIONS, 1e-7
+    )
+    H, _ = normal((T, twist), r, J)
+    return T, twist, H, r
 
 
 def _view_rms(stacked: tuple, r: np.ndarray) -> dict[tuple[int, int], float]:
