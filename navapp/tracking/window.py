@@ -99,33 +99,45 @@ class WindowFit:
         return chi2 > CHI2_6DOF_99
 
 
-def _stack(frames: list[FrameCorners], t_ref_s: float) -> tuple:
-    """All frames' corners as one problem: body points, pixels, camera poses, intrinsics,
-    residual weights, each corner's time from ``t_ref_s``, and (frame, view) per corner."""
+@dataclass(frozen=True)
+class _Stacked:
+    """All frame sets' corners as one problem, per corner: body point, pixel, camera
+    pose, intrinsics, time from the reference time, and which frame set and view."""
+
+    p: np.ndarray  # (n, 3) body frame
+    px: np.ndarray  # (n, 2)
+    R_cw: np.ndarray  # (n, 3, 3)
+    t_cw: np.ndarray  # (n, 3)
+    intr: tuple[np.ndarray, ...]
+    wr: np.ndarray  # (2n,) residual weights
+    dt: np.ndarray  # (n,) s
+    frame_of: np.ndarray  # (n,)
+    view_of: np.ndarray  # (n,)
+
+
+def _stack(frames: list[FrameCorners], t_ref_s: float) -> _Stacked:
     probs = [f.problem for f in frames]
-    intr = tuple(np.concatenate([p.intr[k] for p in probs]) for k in range(5))
-    frame_of = np.concatenate([np.full(len(p.px), i) for i, p in enumerate(probs)])
-    return (
+    return _Stacked(
         np.concatenate([p.pts_body for p in probs]),
         np.concatenate([p.px for p in probs]),
         np.concatenate([p.R_cw for p in probs]),
         np.concatenate([p.t_cw for p in probs]),
-        intr,
+        tuple(np.concatenate([p.intr[k] for p in probs]) for k in range(5)),
         np.concatenate([p.wr for p in probs]),
         np.concatenate([f.t_s for f in frames]) - t_ref_s,
-        frame_of,
+        np.concatenate([np.full(len(p.px), i) for i, p in enumerate(probs)]),
         np.concatenate([p.view_of_point for p in probs]),
     )
 
 
-def _residuals(stacked: tuple, T: np.ndarray, twist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _residuals(st: _Stacked, T: np.ndarray, twist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Residuals (2n,) and their Jacobian (2n, 12) in [pose perturbation, twist]."""
-    p, px, R_cw, t_cw, intr, _, dt, _, _ = stacked
+    p, R_cw, dt = st.p, st.R_cw, st.dt
     R_dt = so3_exp_batch(twist[:3] * dt[:, None])
     q = np.einsum("nij,nj->ni", R_dt, p) + twist[3:] * dt[:, None]  # in the body at t_ref
-    p_cam = np.einsum("nij,nj->ni", R_cw, q @ T[:3, :3].T + T[:3, 3]) + t_cw
-    uv, J_pc = project_cam_points_with_jacobian(*intr, p_cam)
-    r = (uv - px).ravel()
+    p_cam = np.einsum("nij,nj->ni", R_cw, q @ T[:3, :3].T + T[:3, 3]) + st.t_cw
+    uv, J_pc = project_cam_points_with_jacobian(*st.intr, p_cam)
+    r = (uv - st.px).ravel()
     R_cb = R_cw @ T[:3, :3]
     J_pose = J_pc @ point_jacobian(R_cb, q)
     # xi + d: q gains R_dt (d_w dt x p) + d_v dt (the right Jacobian of Exp taken as 1:
@@ -136,14 +148,14 @@ def _residuals(stacked: tuple, T: np.ndarray, twist: np.ndarray) -> tuple[np.nda
 
 
 def _solve(
-    stacked: tuple,
+    stacked: _Stacked,
     T0: np.ndarray,
     twist0: np.ndarray,
     prior: tuple[np.ndarray, np.ndarray] | None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Levenberg-Marquardt on the robust cost plus the twist prior: pose, twist, the
     normal matrix and the final residuals."""
-    wr = stacked[5]
+    wr = stacked.wr
     H_prior = np.zeros((12, 12))
     x_prior = np.zeros(6)
     if prior is not None:
@@ -172,8 +184,9 @@ def _solve(
     return T, twist, H, r
 
 
-def _view_rms(stacked: tuple, r: np.ndarray) -> dict[tuple[int, int], float]:
-    frame_of, view_of = stacked[7], stacked[8]
+def _view_rms(stacked: _Stacked, r: np.ndarray) -> dict[tuple[int, int], float]:
+    """RMS pixel error of each (frame set, view)."""
+    frame_of, view_of = stacked.frame_of, stacked.view_of
     e2 = r[0::2] ** 2 + r[1::2] ** 2
     out = {}
     for key in set(zip(frame_of.tolist(), view_of.tolist(), strict=True)):
@@ -222,12 +235,12 @@ def fit_window(
         kept = {i: list(range(len(f.problem.views))) for i, f in enumerate(frames)}
     n = len(r)
     dof = max(n - 12, 1)
-    factor = max(float(np.sum(stacked[5] * r * r)) / (CORNER_SIGMA_PX**2 * dof), 1.0)
+    factor = max(float(np.sum(stacked.wr * r * r)) / (CORNER_SIGMA_PX**2 * dof), 1.0)
     try:
         cov = CORNER_SIGMA_PX**2 * factor * np.linalg.inv(H)
     except np.linalg.LinAlgError:
         return None
-    current = np.repeat(stacked[7] == stacked[7].max(), 2)
+    current = np.repeat(stacked.frame_of == len(frames) - 1, 2)
     rc = r[current]
     residual = float(np.sqrt(np.mean(rc[0::2] ** 2 + rc[1::2] ** 2)))
     keep_lists = [np.array(kept.get(i, []), int) for i in range(len(frames))]
