@@ -432,8 +432,9 @@ class SimScene:
         body_t_s: dict[str, float] = {}
         if cam is not None and row_time_s > 0:
             t_s = t_row0_s + row_time_s * cam.height / 2
-            body_t_s = self._body_row_times_s(cam, t_row0_s, row_time_s, self.poses_at(t_s))
         poses = self.poses_at(t_s)
+        if cam is not None and row_time_s > 0:
+            body_t_s = self._body_row_times_s(cam, t_row0_s, row_time_s, poses)
         poses.update({n: self._bodies[n].T_world_body(t) for n, t in body_t_s.items()})
         li = self.params.lighting
         exp_s = self.params.sensor.motion_blur_exposure_s

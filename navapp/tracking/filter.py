@@ -27,8 +27,10 @@ import numpy as np
 
 from navapp.tracking.body_pose import right_log, right_perturb
 
-# chi-square 99.9 % quantile for 6 degrees of freedom
+# chi-square quantiles for 6 degrees of freedom (99.9 %, 99 %): a pose or twist beyond
+# them against its covariance is not noise (the filters here, motion.py, window.py)
 CHI2_6DOF_999 = 22.46
+CHI2_6DOF_99 = 16.81
 
 
 @dataclass(frozen=True)
@@ -36,9 +38,6 @@ class FilteredPose:
     T: np.ndarray  # (4, 4) filtered pose
     cov: np.ndarray  # (6, 6) its covariance
     frames_averaged: int  # 1 = the raw measurement
-
-
-CHI2_6DOF_99 = 16.81
 
 
 class StillnessFilter:

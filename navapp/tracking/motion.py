@@ -21,6 +21,7 @@ import numpy as np
 from navapp.config import CameraModel, TagSpec
 from navapp.geometry import make_T, so3_exp, tag_corners_tag, transform_points
 from navapp.tracking.body_pose import BodyPose, Placement, right_log
+from navapp.tracking.filter import CHI2_6DOF_99, CHI2_6DOF_999
 from navapp.tracking.tag_pose import TagView
 
 # The motion model's white-noise acceleration (spectral density as m/s^2 and rad/s^2 over
@@ -36,10 +37,6 @@ INITIAL_TWIST_SIGMA = np.array([3.0] * 3 + [1.0] * 3)
 # shorter one (a coil lost for a few frames mid-move) keeps it (on ``unsync``, 0.2 s
 # against 0.3 s: a +20 mm point p95 in motion of 6.7 against 2.0 mm).
 MAX_GAP_S = 0.3
-# chi-square 99.9 % quantile for 6 degrees of freedom: a pose this far from the
-# prediction is not the motion filtered so far (an IPPE flip, a jolt): the filter restarts.
-CHI2_6DOF_999 = 22.46
-CHI2_6DOF_99 = 16.81
 # Views further than this from the frame set's time are not propagated (a clock mistake,
 # or a camera stalled and caught up): they are fitted as they are.
 MAX_PROPAGATION_S = 0.1
@@ -115,7 +112,8 @@ class BodyMotion:
         except np.linalg.LinAlgError:
             self._start(t_views, T_meas, R)
             return
-        if float(z @ S_inv @ z) > CHI2_6DOF_999:  # not this motion (a flip, a jolt): anew
+        # beyond 99.9 %: not the motion filtered so far (an IPPE flip, a jolt): anew
+        if float(z @ S_inv @ z) > CHI2_6DOF_999:
             self._start(t_views, T_meas, R)
             return
         K = P[:, :6] @ S_inv

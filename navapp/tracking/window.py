@@ -44,6 +44,7 @@ from navapp.tracking.body_pose import (
     right_perturb,
     robust_cost,
 )
+from navapp.tracking.filter import CHI2_6DOF_99
 from navapp.tracking.tag_pose import TagView
 
 # Frame sets in a window (the current one included). Two give a body found again its
@@ -58,7 +59,6 @@ WINDOW_MAX_AGE_S = 0.12
 # filter knows nothing (just found), so that a twist the images cannot tell (one view at
 # one instant) stays within it rather than anywhere.
 HAND_TWIST_SIGMA = np.array([1.0, 1.0, 1.0, 0.1, 0.1, 0.1])
-CHI2_6DOF_99 = 16.81  # a twist within this of zero (against its covariance) is noise
 # From the per-frame fit and the filter's twist it converges fast: on unsync 2 iterations
 # gave the same figures as 6.
 LM_ITERATIONS = 3
@@ -151,16 +151,14 @@ def _solve(
     stacked: _Stacked,
     T0: np.ndarray,
     twist0: np.ndarray,
-    prior: tuple[np.ndarray, np.ndarray] | None,
+    prior: tuple[np.ndarray, np.ndarray],
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Levenberg-Marquardt on the robust cost plus the twist prior: pose, twist, the
     normal matrix and the final residuals."""
     wr = stacked.wr
+    x_prior, P = prior
     H_prior = np.zeros((12, 12))
-    x_prior = np.zeros(6)
-    if prior is not None:
-        x_prior, P = prior
-        H_prior[6:, 6:] = CORNER_SIGMA_PX**2 * np.linalg.inv(P)
+    H_prior[6:, 6:] = CORNER_SIGMA_PX**2 * np.linalg.inv(P)
 
     def evaluate(x: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray, float]:
         r, J = _residuals(stacked, *x)
@@ -212,14 +210,13 @@ def fit_window(
     cameras: dict[str, CameraModel],
     t_ref_s: float,
     T0: np.ndarray,
-    prior: tuple[np.ndarray, np.ndarray] | None,
+    prior: tuple[np.ndarray, np.ndarray],
 ) -> WindowFit | None:
     """The window's fit; ``frames``' last entry is the current frame set. A view that the
     fit explains worse than ``body_pose``'s outlier limit is dropped and the fit redone
     once. None when the current frame set keeps no view."""
-    twist0 = np.zeros(6) if prior is None else prior[0]
     stacked = _stack(frames, t_ref_s)
-    T, twist, H, r = _solve(stacked, T0, twist0, prior)
+    T, twist, H, r = _solve(stacked, T0, prior[0], prior)
     rms = _view_rms(stacked, r)
     limit = max(OUTLIER_MIN_PX, OUTLIER_FACTOR * float(np.median(list(rms.values()))))
     keep = {k for k, e in rms.items() if e <= limit}
