@@ -12,12 +12,18 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import Executor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from navapp.config import CameraModel, Rig
 from navapp.geometry import inv_T, project_points, tag_corners_tag
+from navapp.tracking.blur_track import (
+    drop_weak_views,
+    predicted_pose,
+    recover_views,
+    refit_blurred,
+)
 from navapp.tracking.body_pose import BodyPose, Placement, fuse_joint, fuse_paper
 from navapp.tracking.detect import Roi, TagDetection, TagDetector, make_detector
 from navapp.tracking.motion import BodyMotion, placements, view_offsets_s
@@ -26,6 +32,9 @@ from navapp.tracking.tag_pose import TagView, estimate_tag_pose
 from navapp.tracking.window import BodyWindow
 
 FACING_LIMIT_DEG = 85.0  # tags seen more edge-on than this are not searched for
+# ...except around a lost body: a coil lost edge-on to a camera turns while it is lost and
+# comes back in view of it (on `hard`, 86 deg when lost, found again at 78 deg 12 frames on).
+COAST_FACING_LIMIT_DEG = 89.0
 ROI_MARGIN_FRAC = 0.6  # window margin around a predicted tag, as a fraction of its size
 ROI_MARGIN_MIN_PX = 24
 FINE_SEARCH_BELOW_PX = 60  # windows around tags smaller than this are searched undecimated
@@ -90,9 +99,11 @@ def predict_rois(
     last: dict[str, np.ndarray],
     margin_frac: float = ROI_MARGIN_FRAC,
     fine_always: bool = False,
+    facing_limit_deg: float = FACING_LIMIT_DEG,
 ) -> list[Roi]:
-    """Windows around every tag of each tracked body that should face this camera;
-    ``margin_frac`` of the tag's size around it; ``fine_always``: search undecimated."""
+    """Windows around every tag of each tracked body that should face this camera (within
+    ``facing_limit_deg``); ``margin_frac`` of the tag's size around it; ``fine_always``:
+    search undecimated."""
     T_cam_world = inv_T(cam.T_world_cam)
     rois = []
     for name, T_world_body in last.items():
@@ -102,7 +113,7 @@ def predict_rois(
             if centre[2] <= 0.02:
                 continue
             to_cam = -centre / np.linalg.norm(centre)
-            if np.degrees(np.arccos(np.clip(T_cam_tag[:3, 2] @ to_cam, -1, 1))) > FACING_LIMIT_DEG:
+            if np.degrees(np.arccos(np.clip(T_cam_tag[:3, 2] @ to_cam, -1, 1))) > facing_limit_deg:
                 continue
             uv = project_points(cam.K, cam.dist, T_cam_tag, tag_corners_tag(tag.size_m))
             lo, hi = uv.min(axis=0), uv.max(axis=0)
@@ -145,6 +156,7 @@ class Tracker:
         self.executor = executor
         self.last: dict[str, np.ndarray] = {}
         self.last_seen: dict[str, np.ndarray] = {}  # a lost body's last pose, while coasting
+        self.last_seen_s: dict[str, float] = {}  # ...and its time
         self.lost_frames: dict[str, int] = dict.fromkeys(rig.bodies, 10**9)
         # Each body's recent motion: views of free-running cameras are propagated by it.
         self.motion = {b: BodyMotion() for b in rig.bodies}
@@ -157,6 +169,7 @@ class Tracker:
     def reset(self) -> None:
         self.last = {}
         self.last_seen = {}
+        self.last_seen_s = {}
         self.lost_frames = dict.fromkeys(self.rig.bodies, 10**9)
         for m in self.motion.values():
             m.reset()
@@ -205,7 +218,7 @@ class Tracker:
             coast: list[Roi] = []
             for b, T in coasting.items():
                 grow = ROI_MARGIN_FRAC + COAST_GROWTH_PER_FRAME * self.lost_frames[b]
-                coast += predict_rois(cam, self.rig, {b: T}, grow, fine_always=True)
+                coast += predict_rois(cam, self.rig, {b: T}, grow, True, COAST_FACING_LIMIT_DEG)
             if not self.use_roi or (lost and (recently_lost or name == turn)):
                 plan[name] = SearchPlan(None, tuple(coast))
             else:
@@ -302,6 +315,7 @@ class Tracker:
                 bodies[name] = None  # seen, but too poorly to navigate by (blur, a sliver)
         self.last = {n: p.T_world_body for n, p in bodies.items() if p is not None}
         self.last_seen.update(self.last)
+        self.last_seen_s.update(dict.fromkeys(self.last, timestamp_s))
         for n, p in bodies.items():
             self.lost_frames[n] = 0 if p is not None else self.lost_frames[n] + 1
             self.motion[n].add(timestamp_s, p, *propagated.get(n, (0.0, None)))
@@ -324,4 +338,50 @@ class Tracker:
         first image row; a camera not listed was captured at ``timestamp_s``); the poses
         are for ``timestamp_s``."""
         cams = self.detect_all(images, errors)
-        return self.fuse(frame, timestamp_s, cams, capture_times_s)
+        t0 = time.perf_counter()
+        cams, tried = self._fit_blurred(images, cams, timestamp_s)
+        result = self.fuse(frame, timestamp_s, cams, capture_times_s)
+        if tried:
+            result.timings_ms["blur_fit_ms"] = 1000 * (time.perf_counter() - t0)
+        return result
+
+    def _fit_blurred(
+        self,
+        images: dict[str, np.ndarray | None],
+        cams: dict[str, CameraResult],
+        timestamp_s: float,
+    ) -> tuple[dict[str, CameraResult], bool]:
+        """Tags smeared by motion, fitted by their pattern (``blur_track``). A body no
+        camera read, though seen within ``COAST_FRAMES``, is fitted at its predicted pose in
+        every image; a view of a body moving fast enough to smear it is fitted again from
+        the detector's corners. Returns the cameras' results with those views, and whether
+        any fit was needed."""
+        twists = {b: m.twist_at(timestamp_s) for b, m in self.motion.items()}
+        twists = {b: t for b, t in twists.items() if t is not None}
+        seen = {self.tag_index[v.tag_id][0] for r in cams.values() for v in r.views}
+        predicted = {
+            b: (predicted_pose(T, twists.get(b), timestamp_s - self.last_seen_s[b]), twists.get(b))
+            for b, T in self.last_seen.items()
+            if self.lost_frames[b] <= COAST_FRAMES and (b not in seen or b in twists)
+        }
+        if not predicted:
+            return cams, False
+        lost = set(predicted) - seen
+        names = [n for n in self.cameras if images.get(n) is not None]
+
+        def fit(name: str) -> tuple[TagView, ...]:
+            gray, cam, views = images[name], self.cameras[name], cams[name].views
+            found = {v.tag_id for v in views}
+            views = refit_blurred(gray, cam, views, self.tag_index, twists)
+            return views + tuple(recover_views(gray, cam, self.rig.bodies, predicted, lost, found))
+
+        fits = map(fit, names) if self.executor is None else self.executor.map(fit, names)
+        found = dict(zip(names, fits, strict=True))
+        fitted = {
+            (n, v.tag_id)
+            for n, vs in found.items()
+            for v in vs
+            if not any(v is w for w in cams[n].views)
+        }
+        kept = drop_weak_views(found, fitted, self.tag_index)
+        return {n: replace(r, views=kept.get(n, r.views)) for n, r in cams.items()}, True
