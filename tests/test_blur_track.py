@@ -48,36 +48,61 @@ def test_the_smear_kernel_is_a_centred_line_of_the_given_length():
     np.testing.assert_allclose(k, k[::-1, ::-1], atol=1e-7)  # centred
 
 
+def _fitted_view(smeared, camera: str):
+    """The coil tag's view fitted in ``camera`` from the pose two frames earlier, and the
+    tag's truth there."""
+    rig, cams, images, truth, _, T_before = smeared
+    cam, tag = cams[camera], rig.bodies["coil"].tags[0]
+    corners_pred, smear_pred = predicted_tag(cam, T_before, None, tag)
+    fit = fit_blurred_tag(images[camera], cam, tag.id, corners_pred, smear_pred)
+    T_ref = inv_T(cam.T_world_cam) @ T_before @ tag.T_body_tag
+    view = None if fit is None else blurred_view(cam, fit, tag, T_ref)
+    return fit, view, truth[camera].tags[tag.id], corners_pred
+
+
+def _point_error_mm(pose, T_true) -> float:
+    return 1000 * float(
+        np.linalg.norm(
+            transform_points(pose.T_world_body, POINT_20MM) - transform_points(T_true, POINT_20MM)
+        )
+    )
+
+
 @pytest.mark.slow  # renders the `hard` scene
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize("camera", ["cam0", "cam1"])
 def test_a_smeared_tag_no_detector_reads_is_fitted_within_its_sigma(smeared, camera):
-    rig, cams, images, truth, T_now, T_before = smeared
-    cam, gray = cams[camera], images[camera]
+    rig, cams, images, _, T_now, _ = smeared
     coil = rig.bodies["coil"]
-    tag = coil.tags[0]
-    true_tag = truth[camera].tags[tag.id]
+    fit, view, true_tag, corners_pred = _fitted_view(smeared, camera)
     assert true_tag.state == "full" and true_tag.motion_blur_px > 15
     uv = np.asarray(true_tag.corners_px)
     det = make_detector("apriltag", rig.tag_index().keys())
     window = Roi(*(uv.min(axis=0) - 60).astype(int), *(uv.max(axis=0) + 60).astype(int), True)
-    assert tag.id not in {d.tag_id for d in det.detect(gray) + det.detect(gray, [window])}
-
-    corners_pred, smear_pred = predicted_tag(cam, T_before, None, tag)
+    found = det.detect(images[camera]) + det.detect(images[camera], [window])
+    assert coil.tags[0].id not in {d.tag_id for d in found}
     assert np.abs(corners_pred - uv).max() > 30  # the prediction is well off
-    fit = fit_blurred_tag(gray, cam, tag.id, corners_pred, smear_pred)
+
     assert fit is not None and fit.accepted
     assert abs(np.hypot(*fit.blur_px) - true_tag.motion_blur_px) < 2.0
-    assert np.linalg.norm(fit.corners_px - uv, axis=1).max() < 1.5
+    corner_err_px = np.linalg.norm(fit.corners_px - uv, axis=1)
+    assert corner_err_px.max() < 1.5
+    assert corner_err_px.max() < 3 * view.corner_sigma_px
+    pose = fuse_joint(coil, [view], cams)
+    assert _point_error_mm(pose, T_now) < 3 * pose.sigma_translation_mm  # an honest sigma
 
-    T_ref = inv_T(cam.T_world_cam) @ T_before @ tag.T_body_tag
-    pose = fuse_joint(coil, [blurred_view(cam, fit, tag, T_ref)], cams)
-    err_mm = 1000 * np.linalg.norm(
-        transform_points(pose.T_world_body, POINT_20MM) - transform_points(T_now, POINT_20MM)
-    )
-    assert err_mm < 3.0
-    assert err_mm < 3 * pose.sigma_translation_mm  # an honest sigma...
-    assert pose.sigma_translation_mm < 10.0  # ...that still lets the coil be tracked
+
+@pytest.mark.slow  # renders the `hard` scene
+@pytest.mark.timeout(300)
+def test_the_two_fitted_views_track_the_coil(smeared):
+    """Fused as the tracker fuses them: within 2 mm, inside its sigma, and tracked."""
+    rig, cams, _, _, T_now, T_before = smeared
+    views = [_fitted_view(smeared, c)[1] for c in ("cam0", "cam1")]
+    pose = fuse_joint(rig.bodies["coil"], views, cams, T_before)
+    err_mm = _point_error_mm(pose, T_now)
+    assert err_mm < 2.0
+    assert err_mm < 3 * pose.sigma_translation_mm
+    assert pose.sigma_translation_mm < 10.0  # tracker.MAX_SIGMA_MM: it is output
 
 
 @pytest.mark.slow  # renders the `hard` scene

@@ -85,5 +85,7 @@ def test_a_coil_lost_to_blur_is_found_again_around_its_last_pose(hard_frames, mo
         assert T_world_coil[f] is not None, f"frame {f}: coil not found"
         true = scene.state(f).T_world_body["coil"]
         assert np.linalg.norm(T_world_coil[f][:3, 3] - true[:3, 3]) < 2e-3, f
-    monkeypatch.setattr(tracker_mod, "COAST_FRAMES", 0)  # the search as it was before
+    monkeypatch.setattr(tracker_mod, "COAST_FRAMES", 0)  # the search as it was before...
+    # ...without the pattern fit of smeared tags (tests/test_blur_track.py)
+    monkeypatch.setattr(Tracker, "_fit_blurred", lambda self, images, cams, t_s: (cams, False))
     assert all(_track(scene, frames)[f] is None for f in RECOVERED)

@@ -360,7 +360,12 @@ class Tracker:
         twists = {b: t for b, t in twists.items() if t is not None}
         seen = {self.tag_index[v.tag_id][0] for r in cams.values() for v in r.views}
         predicted = {
-            b: (predicted_pose(T, twists.get(b), timestamp_s - self.last_seen_s[b]), twists.get(b))
+            b: (
+                predicted_pose(
+                    T, twists.get(b), timestamp_s - self.last_seen_s.get(b, timestamp_s)
+                ),
+                twists.get(b),
+            )
             for b, T in self.last_seen.items()
             if self.lost_frames[b] <= COAST_FRAMES and (b not in seen or b in twists)
         }
