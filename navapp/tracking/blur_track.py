@@ -55,6 +55,7 @@ TEXTURE_PAD_CELLS = 2
 SEARCH_PX = 90  # the coarse search looks this far around the predicted tag
 COARSE_BLUR_LENGTHS_PX = (10.0, 20.0)  # smears the coarse search tries besides the predicted
 REFIT_BLUR_PX = 6.0  # a detected tag smeared this far is fitted again by its pattern
+MIN_COARSE_NCC = 0.6  # the coarse search's best match must be this good (tags: 0.8-0.95)
 MAX_FIT_MOVE_PX = 20.0  # the fit may move a corner this far from the coarse search's start
 MAX_BLUR_PX = 40.0  # longer smears are not fitted
 MIN_TAG_PX = 24.0  # a tag smaller than this (its largest extent) is not fitted
@@ -74,7 +75,8 @@ MAX_CORNER_SIGMA_PX = 3.0  # a fit this loose is no view of the tag
 WEAK_VIEW_RATIO = 3.0
 MAX_ITERATIONS = 8
 MAX_SURROUND = 0.5  # fitted pixels owe at most this share to the tag's surround
-DIFF_STEP_PX = 0.1  # forward differences of the render, full-resolution pixels
+FLOW_STEP_PX = 0.01  # corner step for the flow of the tag's points (ideal pixels)
+SMEAR_STEP_PX = 0.1  # smear step for its forward differences (full-resolution pixels)
 
 
 @dataclass(frozen=True)
@@ -169,11 +171,18 @@ class _Model:
         v, u = np.mgrid[0:h, 0:w]
         uv = np.column_stack([x0 + scale * u.ravel() + off, y0 + scale * v.ravel() + off])
         self.ideal_h = np.column_stack([_to_ideal(cam, uv), np.ones(len(uv))])
+        # Per pixel, ideal pixels -> steps of this grid (the inverse of the lens' local
+        # stretch, times 1/scale): how a move of the tag's image shows in this window.
+        ideal = self.ideal_h[:, :2].reshape(h, w, 2)
+        d_dv, d_du = np.gradient(ideal, axis=(0, 1))
+        D = np.stack([d_du, d_dv], axis=-1).reshape(-1, 2, 2)  # columns: d ideal / d (u, v)
+        self.grid_from_ideal = np.linalg.inv(D)
         # Area averaging blurs too; the optics' Gaussian shrinks with the pixels.
         self.psf_px = math.sqrt((PSF_SIGMA_PX / scale) ** 2 + (0.3 if scale > 1 else 0.0))
 
-    def layers(self, corners_ideal: np.ndarray, blur_px: np.ndarray, texture: tuple) -> tuple:
-        """The blurred pattern and the blurred surround (1 outside the printed square)."""
+    def sharp(self, corners_ideal: np.ndarray, texture: tuple) -> tuple:
+        """The pattern and its surround (1 outside the printed square) before any blur,
+        and the texel coordinates (homogeneous, (n, 3)) of the window's pixels."""
         alb, mask = texture
         H = cv2.getPerspectiveTransform(
             corners_ideal.astype(np.float32), _texture_corners().astype(np.float32)
@@ -184,10 +193,51 @@ class _Model:
             my = (p[:, 1] / p[:, 2]).reshape(self.shape).astype(np.float32)
         a = cv2.remap(alb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
         o = 1.0 - cv2.remap(mask, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        return a, o, p
+
+    def smear(self, a: np.ndarray, o: np.ndarray, blur_px: np.ndarray) -> tuple:
         k = motion_kernel(np.asarray(blur_px) / self.scale, self.psf_px)
-        a = cv2.filter2D(a, -1, k, borderType=cv2.BORDER_REPLICATE)
-        o = cv2.filter2D(o, -1, k, borderType=cv2.BORDER_REPLICATE)
-        return a, o
+        return (
+            cv2.filter2D(a, -1, k, borderType=cv2.BORDER_REPLICATE),
+            cv2.filter2D(o, -1, k, borderType=cv2.BORDER_REPLICATE),
+        )
+
+    def layers(self, corners_ideal: np.ndarray, blur_px: np.ndarray, texture: tuple) -> tuple:
+        """The blurred pattern and the blurred surround."""
+        a, o, _ = self.sharp(corners_ideal, texture)
+        return self.smear(a, o, blur_px)
+
+    def jacobian(self, x: np.ndarray, start: np.ndarray, texture: tuple, where, coef):
+        """d(residual)/d(4 corners, smear) at ``x``, (n, 10). The corners move the blurred
+        render along the flow of its tag points (blur and a flow nearly constant over the
+        kernel commute): no render per corner coordinate, so a step costs three renders
+        instead of eleven. The smear's two columns are forward differences."""
+        corners = start + x[:8].reshape(4, 2)
+        a0, o0, t_h = self.sharp(corners, texture)
+        a, o = self.smear(a0, o0, x[8:])
+        m = coef[0] * a + coef[1] * o
+        gv, gu = np.gradient(m)
+        g = np.stack([gu.ravel(), gv.ravel()], axis=1)[where.ravel()]
+        t_w = t_h[where.ravel()]
+        x_w = self.ideal_h[where.ravel(), :2]
+        J = np.empty((len(t_w), 10))
+        tex = _texture_corners().astype(np.float32)
+        for j in range(8):
+            c2 = corners.copy()
+            c2.flat[j] += FLOW_STEP_PX
+            H2 = cv2.getPerspectiveTransform(c2.astype(np.float32), tex)
+            q = t_w @ np.linalg.inv(H2).T
+            flow = (q[:, :2] / q[:, 2:] - x_w) / FLOW_STEP_PX  # ideal px per corner px
+            G = np.einsum("nij,nj->ni", self.grid_from_ideal[where.ravel()], flow)
+            J[:, j] = np.sum(g * G, axis=1)  # the model moves with the flow: -dM, +dr
+        for k in range(2):
+            d = x[8:].copy()
+            d[k] += SMEAR_STEP_PX
+            a2, o2 = self.smear(a0, o0, d)
+            J[:, 8 + k] = -((coef[0] * (a2 - a) + coef[1] * (o2 - o))[where]) / SMEAR_STEP_PX
+        # The linear parameters are re-solved at every step: project their span out.
+        X = np.column_stack([a[where], o[where], np.ones(len(t_w))]).astype(np.float64)
+        return J - X @ (_inv3(X.T @ X + 1e-9 * np.eye(3)) @ (X.T @ J))
 
     def explain(self, a: np.ndarray, o: np.ndarray, where: np.ndarray) -> tuple:
         """Gain, surround and offset by linear least squares: (residual, coefficients)."""
@@ -195,7 +245,7 @@ class _Model:
         y = self.pixels[where].astype(np.float64)
         cols = (a, o, np.ones(len(y)))
         XtX = np.array([[float(u @ v) for v in cols] for u in cols]) + 1e-9 * np.eye(3)
-        coef = _solve3(XtX, np.array([float(u @ y) for u in cols]))
+        coef = _inv3(XtX) @ np.array([float(u @ y) for u in cols])
         return y - (coef[0] * a + coef[1] * o + coef[2]), coef
 
     def ncc(self, corners_ideal, blur_px, texture, where) -> float:
@@ -205,17 +255,30 @@ class _Model:
         return float(np.sqrt(max(0.0, 1.0 - np.mean(r * r) / var))) if var > 0 else 0.0
 
 
-def _solve3(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """A 3x3 system by Cramer's rule: LAPACK's call overhead dominates at this size."""
-    det = float(np.linalg.det(A))
-    if abs(det) < 1e-12:
-        return np.zeros(3)
-    out = np.empty(3)
-    for i in range(3):
-        Ai = A.copy()
-        Ai[:, i] = b
-        out[i] = float(np.linalg.det(Ai)) / det
-    return out
+def _inv3(A: np.ndarray) -> np.ndarray:
+    """The inverse of a 3x3 matrix by its adjugate: LAPACK's call overhead dominates at
+    this size (a least-squares call on the window's pixels took 55 ms, this 20 us)."""
+    adj = np.array(
+        [
+            [
+                A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1],
+                A[0, 2] * A[2, 1] - A[0, 1] * A[2, 2],
+                A[0, 1] * A[1, 2] - A[0, 2] * A[1, 1],
+            ],
+            [
+                A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2],
+                A[0, 0] * A[2, 2] - A[0, 2] * A[2, 0],
+                A[0, 2] * A[1, 0] - A[0, 0] * A[1, 2],
+            ],
+            [
+                A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0],
+                A[0, 1] * A[2, 0] - A[0, 0] * A[2, 1],
+                A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0],
+            ],
+        ]
+    )
+    det = float(A[0] @ adj[:, 0])
+    return adj / det if abs(det) > 1e-12 else np.zeros((3, 3))
 
 
 def _to_ideal(cam: CameraModel, px: np.ndarray) -> np.ndarray:
@@ -280,7 +343,9 @@ def _coarse_start(gray, cam, corners_px, blur_pred_px, tag_id, scale):
         if best is None or top > best[0]:
             shift = np.array([sb[0] + scale * bx - tb[0], sb[1] + scale * by - tb[1]], float)
             best = (top, shift, blur)
-    return None if best is None else (best[1], best[2])
+    if best is None or best[0] < MIN_COARSE_NCC:
+        return None  # nothing like the tag there (a hand, the coil's own body before it)
+    return best[1], best[2]
 
 
 def _huber_weights(r: np.ndarray, k: float) -> np.ndarray:
@@ -288,18 +353,14 @@ def _huber_weights(r: np.ndarray, k: float) -> np.ndarray:
     return np.where(a <= k, 1.0, k / np.maximum(a, 1e-12))
 
 
-def _gauss_newton(residual, x0: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Levenberg-Marquardt with Huber weights and a forward-difference Jacobian; returns
-    the solution, its residual and its Jacobian."""
+def _gauss_newton(residual, jacobian, x0: np.ndarray, k: float) -> tuple:
+    """Levenberg-Marquardt with Huber weights; ``residual(x) -> (r, coef)``,
+    ``jacobian(x, coef) -> J``. Returns the solution, its residual and its Jacobian."""
     x = x0.copy()
-    r = residual(x)
+    r, coef = residual(x)
     lam = 1e-3
-    J = np.zeros((len(r), len(x)))
+    J = jacobian(x, coef)
     for _ in range(MAX_ITERATIONS):
-        for j in range(len(x)):
-            dx = np.zeros(len(x))
-            dx[j] = DIFF_STEP_PX
-            J[:, j] = (residual(x + dx) - r) / DIFF_STEP_PX
         w = _huber_weights(r, k)
         A = J.T @ (w[:, None] * J)
         g = J.T @ (w * r)
@@ -307,15 +368,18 @@ def _gauss_newton(residual, x0: np.ndarray, k: float) -> tuple[np.ndarray, np.nd
         improved = False
         for _ in range(6):
             step = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-9), g)
-            r_new = residual(x + step)
+            r_new, coef_new = residual(x + step)
             w_new = _huber_weights(r_new, k)
             if float(np.sum(w_new * r_new * r_new)) < cost:
-                x, r = x + step, r_new
+                x, r, coef = x + step, r_new, coef_new
                 lam = max(lam / 3, 1e-6)
                 improved = True
                 break
             lam *= 4
-        if not improved or np.max(np.abs(step)) < 0.03:
+        if not improved:
+            break
+        J = jacobian(x, coef)
+        if np.max(np.abs(step)) < 0.03:
             break
     return x, r, J
 
@@ -365,14 +429,17 @@ def fit_blurred_tag(
     _, o_start = model.layers(start, blur_pred_px, texture)
     where &= o_start < MAX_SURROUND
 
-    def residual(x: np.ndarray) -> np.ndarray:
+    def residual(x: np.ndarray) -> tuple:
         a, o = model.layers(start + x[:8].reshape(4, 2), x[8:], texture)
-        return model.explain(a, o, where)[0]
+        return model.explain(a, o, where)
+
+    def jacobian(x: np.ndarray, coef: np.ndarray) -> np.ndarray:
+        return model.jacobian(x, start, texture, where, coef)
 
     x0 = np.concatenate([np.zeros(8), blur_pred_px])
-    r0 = residual(x0)
+    r0, _ = residual(x0)
     noise = 1.4826 * float(np.median(np.abs(r0 - np.median(r0)))) + 1.0
-    x, r, J = _gauss_newton(residual, x0, 2.0 * noise)
+    x, r, J = _gauss_newton(residual, jacobian, x0, 2.0 * noise)
     corners_ideal = start + x[:8].reshape(4, 2)
     blur = x[8:]
     if np.hypot(*blur) > MAX_BLUR_PX or not _convex(corners_ideal):
