@@ -58,6 +58,7 @@ REFIT_BLUR_PX = 6.0  # a detected tag smeared this far is fitted again by its pa
 MIN_COARSE_NCC = 0.6  # the coarse search's best match must be this good (tags: 0.8-0.95)
 MAX_FIT_MOVE_PX = 20.0  # the fit may move a corner this far from the coarse search's start
 MAX_BLUR_PX = 40.0  # longer smears are not fitted
+MAX_FACING_DEG = 82.0  # a tag predicted more edge-on than this is not fitted
 MIN_TAG_PX = 24.0  # a tag smaller than this (its largest extent) is not fitted
 MIN_CONTRAST_DN = 12.0  # printed black to white, after the gain fit
 MIN_NCC = 0.85  # correlation of the fitted render with the pixels
@@ -498,7 +499,7 @@ def predicted_tag(
     if T_cam_tag[2, 3] <= 0.05:
         return None
     to_cam = -T_cam_tag[:3, 3] / np.linalg.norm(T_cam_tag[:3, 3])
-    if T_cam_tag[:3, 2] @ to_cam < math.cos(math.radians(82.0)):
+    if T_cam_tag[:3, 2] @ to_cam < math.cos(math.radians(MAX_FACING_DEG)):
         return None
     corners = project_points(cam.K, cam.dist, T_cam_tag, tag_corners_tag(tag.size_m))
     if (
