@@ -508,19 +508,8 @@ def predicted_tag(
         or np.any(corners[:, 1] > cam.height - 3)
     ):
         return None
-    return corners, smear_px(cam, T_cam_body, twist, tag, exposure_s)
-
-
-def smear_px(
-    cam: CameraModel,
-    T_cam_body: np.ndarray,
-    twist: np.ndarray | None,
-    tag: TagSpec,
-    exposure_s: float = DEFAULT_EXPOSURE_S,
-) -> np.ndarray:
-    """The image motion (px) of the tag's centre over an exposure centred on this pose."""
     if twist is None:
-        return np.zeros(2)
+        return corners, np.zeros(2)
     ends = [
         project_points(
             cam.K,
@@ -530,7 +519,7 @@ def smear_px(
         )
         for sign in (-0.5, 0.5)
     ]
-    return ends[1] - ends[0]
+    return corners, ends[1] - ends[0]  # the image motion of the tag's centre
 
 
 def blurred_view(
@@ -617,13 +606,12 @@ def refit_blurred(
     for v in views:
         body, tag = tag_index[v.tag_id]
         twist = twists.get(body)
-        if twist is not None:
-            T_cam_body = v.T_cam_tag @ inv_T(tag.T_body_tag)
-            smear = smear_px(cam, T_cam_body, twist, tag, exposure_s)
-            if np.hypot(*smear) >= REFIT_BLUR_PX:
-                fit = fit_blurred_tag(gray, cam, v.tag_id, v.corners_px, smear, search=False)
-                if fit is not None and fit.accepted:
-                    v = blurred_view(cam, fit, tag, v.T_cam_tag, v.ambiguous) or v
+        T_world_body = cam.T_world_cam @ v.T_cam_tag @ inv_T(tag.T_body_tag)
+        pred = None if twist is None else predicted_tag(cam, T_world_body, twist, tag, exposure_s)
+        if pred is not None and np.hypot(*pred[1]) >= REFIT_BLUR_PX:
+            fit = fit_blurred_tag(gray, cam, v.tag_id, v.corners_px, pred[1], search=False)
+            if fit is not None and fit.accepted:
+                v = blurred_view(cam, fit, tag, v.T_cam_tag, v.ambiguous) or v
         out.append(v)
     return tuple(out)
 
