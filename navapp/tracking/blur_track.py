@@ -6,7 +6,9 @@ the tag: we know its pattern exactly (tag36h11 bits with the one-cell white bord
 printed), roughly where it is (the body's predicted pose) and roughly how it moves (the
 body's twist). So instead of detecting, we render the pattern through a homography, blur
 it along a straight image motion over the exposure and by the optics, and fit that render
-to the pixels (Gauss-Newton / trust-region least squares, ``scipy.optimize.least_squares``).
+to the pixels (Levenberg-Marquardt with Huber weights). Why not deblur and then detect:
+deblurring a 20 px smear of a dim tag amplifies its noise, needs the smear exactly, and
+leaves the detector the same problem (docs/design.md, *Smeared tags*).
 
 Unknowns: the tag's four corners in undistorted pixels (an 8-DoF homography; the pose is
 then the usual IPPE of those corners, ``tag_pose``) and the image motion of the tag during
