@@ -601,9 +601,10 @@ def refit_blurred(
     twists: dict[str, np.ndarray],
     exposure_s: float = DEFAULT_EXPOSURE_S,
 ) -> tuple[TagView, ...]:
-    """The views, those of tags smeared by ``REFIT_BLUR_PX`` or more (by their body's
-    twist) replaced by the pattern fit from the detector's corners where it is accepted:
-    a detector that still reads a smeared tag places its corners a pixel or more off."""
+    """The views, those of tags smeared by ``REFIT_BLUR_PX`` or more (predicted by their
+    body's twist, and then measured by the fit) replaced by the pattern fit from the
+    detector's corners where it is accepted: a detector that still reads a smeared tag
+    places its corners a pixel or more off."""
     out = []
     for v in views:
         body, tag = tag_index[v.tag_id]
@@ -612,7 +613,9 @@ def refit_blurred(
         pred = None if twist is None else predicted_tag(cam, T_world_body, twist, tag, exposure_s)
         if pred is not None and np.hypot(*pred[1]) >= REFIT_BLUR_PX:
             fit = fit_blurred_tag(gray, cam, v.tag_id, v.corners_px, pred[1], search=False)
-            if fit is not None and fit.accepted:
+            # Only a smear the image shows: the exposure is a guess, and on a sharp tag (a
+            # short exposure) the detector's corners are the better ones.
+            if fit is not None and fit.accepted and np.hypot(*fit.blur_px) >= REFIT_BLUR_PX:
                 v = blurred_view(cam, fit, tag, v.T_cam_tag, v.ambiguous) or v
         out.append(v)
     return tuple(out)
