@@ -2,8 +2,9 @@
 
 Body-agnostic: it knows tagged rigid bodies, not heads or coils (the coil in the head,
 and everything after it, is ``navapp.pipeline``). Per camera, in worker threads (OpenCV
-and the AprilTag library release the GIL): detect, per-tag IPPE pose. Then, for every
-body, one joint estimate from all its tags in all cameras. Detection is searched only in
+and the AprilTag library release the GIL): detect, per-tag IPPE pose; tags smeared by a
+fast or lost body's motion are fitted by their printed pattern (``blur_track``). Then, for
+every body, one joint estimate from all its tags in all cameras. Detection is searched only in
 windows around where each tag of a tracked body is predicted to be; full frames are
 searched only for a camera while some body is lost.
 """
