@@ -2,7 +2,7 @@
 
 Frame 77 of ``hard`` (seed 1) catches the coil mid-move: its tag is smeared by 22 px in
 cam0 and 17 px in cam1, and the AprilTag detector reads it in neither, not even searching
-undecimated around it. The fit starts from the coil's pose two frames earlier (40-50 px
+undecimated around it. The fit starts from the coil's pose two frames earlier (50-80 px
 away) with no velocity known, as the tracker does for a coil it has just lost.
 """
 
