@@ -29,7 +29,7 @@ POINT_20MM = np.array([0.0, 0.0, 0.020])
 def smeared():
     scene = SimScene("hard", seed=1)
     cams = {c.name: c for c in scene.rig.cameras}
-    images = {n: cv2.cvtColor(scene.render_camera(FRAME, n), cv2.COLOR_BGR2GRAY) for n in cams}
+    images = {n: cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) for n, img in scene.render(FRAME).items()}
     truth = scene.truth(FRAME)
     T_now = scene.state(FRAME).T_world_body["coil"]
     T_before = scene.state(FRAME - 2).T_world_body["coil"]
