@@ -57,6 +57,14 @@ TEXTURE_PAD_CELLS = 2
 SEARCH_PX = 90  # the coarse search looks this far around the predicted tag
 COARSE_BLUR_LENGTHS_PX = (10.0, 20.0)  # smears the coarse search tries besides the predicted
 REFIT_BLUR_PX = 6.0  # a detected tag smeared this far is fitted again by its pattern
+# A camera's exposure as its refits measure it: each measured smear against the predicted
+# one moves it this share of the way (bounded: a short exposure still smears a fast tag).
+EXPOSURE_LEARNING = 0.3
+MIN_EXPOSURE_S, MAX_EXPOSURE_S = 0.001, 0.05
+# While the learned exposure predicts no smear worth a refit, one in this many candidates
+# (a tag whose smear the default exposure would predict) is fitted anyway, so a camera whose
+# exposure grows (dimmer light, auto-exposure) is learned again.
+EXPOSURE_PROBE_EVERY = 30
 MIN_COARSE_NCC = 0.6  # the coarse search's best match must be this good (tags: 0.8-0.95)
 MAX_FIT_MOVE_PX = 20.0  # the fit may move a corner this far from the coarse search's start
 MAX_BLUR_PX = 40.0  # longer smears are not fitted
@@ -593,30 +601,67 @@ def recover_views(
     return out
 
 
+@dataclass
+class CameraExposure:
+    """One camera's exposure, learned from its refits: the default is a guess, and a
+    camera that exposes briefly would otherwise have every moving tag fitted in vain (on
+    ``paper``, no motion blur: the p95 cost of a frame set 50 -> 80 ms)."""
+
+    exposure_s: float = DEFAULT_EXPOSURE_S
+    _candidates: int = 0
+
+    def should_fit(self, smear_px: float) -> bool:
+        """Fit a tag whose smear at the learned exposure is ``smear_px``? ``smear_px`` is
+        predicted with the learned exposure; a probe now and then keeps learning."""
+        if smear_px >= REFIT_BLUR_PX:
+            return True
+        if smear_px * DEFAULT_EXPOSURE_S / self.exposure_s < REFIT_BLUR_PX:
+            return False  # the default exposure would not fit it either
+        self._candidates += 1
+        return self._candidates % EXPOSURE_PROBE_EVERY == 0
+
+    def learn(self, predicted_px: float, measured_px: float) -> None:
+        """Move the exposure towards what the fit measured (``predicted_px`` at the learned
+        exposure)."""
+        if predicted_px <= 1e-6:
+            return
+        seen = self.exposure_s * measured_px / predicted_px
+        e = self.exposure_s + EXPOSURE_LEARNING * (seen - self.exposure_s)
+        self.exposure_s = float(np.clip(e, MIN_EXPOSURE_S, MAX_EXPOSURE_S))
+
+
 def refit_blurred(
     gray: np.ndarray,
     cam: CameraModel,
     views: tuple[TagView, ...],
     tag_index: dict[int, tuple[str, TagSpec]],
     twists: dict[str, np.ndarray],
-    exposure_s: float = DEFAULT_EXPOSURE_S,
+    exposure: CameraExposure,
 ) -> tuple[TagView, ...]:
     """The views, those of tags smeared by ``REFIT_BLUR_PX`` or more (predicted by their
-    body's twist, and then measured by the fit) replaced by the pattern fit from the
-    detector's corners where it is accepted: a detector that still reads a smeared tag
-    places its corners a pixel or more off."""
+    body's twist at the camera's learned ``exposure``, and then measured by the fit)
+    replaced by the pattern fit from the detector's corners where it is accepted: a
+    detector that still reads a smeared tag places its corners a pixel or more off."""
     out = []
     for v in views:
         body, tag = tag_index[v.tag_id]
         twist = twists.get(body)
         T_world_body = cam.T_world_cam @ v.T_cam_tag @ inv_T(tag.T_body_tag)
-        pred = None if twist is None else predicted_tag(cam, T_world_body, twist, tag, exposure_s)
-        if pred is not None and np.hypot(*pred[1]) >= REFIT_BLUR_PX:
+        pred = (
+            None
+            if twist is None
+            else predicted_tag(cam, T_world_body, twist, tag, exposure.exposure_s)
+        )
+        smear_px = 0.0 if pred is None else float(np.hypot(*pred[1]))
+        if pred is not None and exposure.should_fit(smear_px):
             fit = fit_blurred_tag(gray, cam, v.tag_id, v.corners_px, pred[1], search=False)
-            # Only a smear the image shows: the exposure is a guess, and on a sharp tag (a
-            # short exposure) the detector's corners are the better ones.
-            if fit is not None and fit.accepted and np.hypot(*fit.blur_px) >= REFIT_BLUR_PX:
-                v = blurred_view(cam, fit, tag, v.T_cam_tag, v.ambiguous) or v
+            if fit is not None and fit.accepted:
+                measured_px = float(np.hypot(*fit.blur_px))
+                exposure.learn(smear_px, measured_px)
+                # Only a smear the image shows: on a sharp tag (a short exposure) the
+                # detector's corners are the better ones.
+                if measured_px >= REFIT_BLUR_PX:
+                    v = blurred_view(cam, fit, tag, v.T_cam_tag, v.ambiguous) or v
         out.append(v)
     return tuple(out)
 

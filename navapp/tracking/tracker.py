@@ -20,6 +20,7 @@ import numpy as np
 from navapp.config import CameraModel, Rig
 from navapp.geometry import inv_T, project_points, tag_corners_tag
 from navapp.tracking.blur_track import (
+    CameraExposure,
     drop_weak_views,
     predicted_pose,
     recover_views,
@@ -163,6 +164,8 @@ class Tracker:
         self.motion = {b: BodyMotion() for b in rig.bodies}
         # ...and its last frame sets' corners, to fit its pose and twist together.
         self.windows = {b: BodyWindow() for b in rig.bodies}
+        # Each camera's exposure as the pattern fits of smeared tags measure it.
+        self.exposure = {c: CameraExposure() for c in self.cameras}
         self.refine = refine
         self._refine_bodies: set[str] = set(rig.bodies)
         self._frames_seen = 0
@@ -378,7 +381,7 @@ class Tracker:
         def fit(name: str) -> tuple[TagView, ...]:
             gray, cam, views = images[name], self.cameras[name], cams[name].views
             found = {v.tag_id for v in views}
-            views = refit_blurred(gray, cam, views, self.tag_index, twists)
+            views = refit_blurred(gray, cam, views, self.tag_index, twists, self.exposure[name])
             return views + tuple(recover_views(gray, cam, self.rig.bodies, predicted, lost, found))
 
         fits = map(fit, names) if self.executor is None else self.executor.map(fit, names)
