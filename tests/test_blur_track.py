@@ -13,6 +13,11 @@ import pytest
 from navapp.geometry import inv_T, transform_points
 from navapp.sim import SimScene
 from navapp.tracking.blur_track import (
+    DEFAULT_EXPOSURE_S,
+    EXPOSURE_PROBE_EVERY,
+    MIN_EXPOSURE_S,
+    REFIT_BLUR_PX,
+    CameraExposure,
     blurred_view,
     fit_blurred_tag,
     motion_kernel,
@@ -119,3 +124,22 @@ def test_a_wrong_prediction_is_rejected(smeared):
     away = corners_pred + np.array([0.0, 260.0])  # below the coil: its handle, the room
     fit = fit_blurred_tag(gray, cam, tag.id, away, smear_pred)
     assert fit is None or not fit.accepted
+
+
+def test_a_camera_that_exposes_briefly_stops_being_refitted_and_is_probed_again() -> None:
+    """The exposure a camera's fits measure replaces the default guess: a sharp camera's
+    moving tags are then not fitted in vain, yet one candidate in EXPOSURE_PROBE_EVERY is,
+    so a camera whose exposure grows is learned again."""
+    e = CameraExposure()
+    assert e.should_fit(2 * REFIT_BLUR_PX)
+    for _ in range(40):  # predicted 12 px at the learned exposure, the image shows 1 px
+        predicted = 12.0 * e.exposure_s / DEFAULT_EXPOSURE_S
+        e.learn(predicted, 1.0)
+    assert MIN_EXPOSURE_S <= e.exposure_s < 0.1 * DEFAULT_EXPOSURE_S
+    smear_now = 12.0 * e.exposure_s / DEFAULT_EXPOSURE_S  # what that tag predicts now
+    fits = [e.should_fit(smear_now) for _ in range(3 * EXPOSURE_PROBE_EVERY)]
+    assert sum(fits) == 3  # probes only
+    assert not CameraExposure().should_fit(0.5 * REFIT_BLUR_PX)  # no smear at the default
+    for _ in range(40):  # the light dims: the probes measure a long smear
+        e.learn(12.0 * e.exposure_s / DEFAULT_EXPOSURE_S, 24.0)
+    assert e.exposure_s > DEFAULT_EXPOSURE_S
