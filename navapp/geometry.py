@@ -60,17 +60,19 @@ def so3_exp(w: Array) -> Array:
 
 
 def so3_exp_batch(w: Array) -> Array:
-    """Rotation matrices (n, 3, 3) of rotation vectors (n, 3), as ``so3_exp`` each."""
+    """Rotation matrices (n, 3, 3) of rotation vectors (n, 3), as ``so3_exp`` each (second
+    order Taylor terms below 1e-6 rad, where the closed form loses its digits)."""
     w = np.asarray(w, dtype=float).reshape(-1, 3)
-    theta = np.linalg.norm(w, axis=1)
+    theta2 = np.sum(w * w, axis=1)
+    theta = np.sqrt(theta2)
+    small = theta < 1e-6
+    th = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0 - theta2 / 6.0, np.sin(th) / th)
+    b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(th)) / (th * th))
     K = np.zeros((len(w), 3, 3))
     K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
     K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
-    small = theta < 1e-9
-    t = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0, np.sin(t) / t)
-    b = np.where(small, 0.5, (1.0 - np.cos(t)) / t**2)
-    return np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
+    return np.eye(3) + a[:, None, None] * K + b[:, None, None] * np.einsum("nij,njk->nik", K, K)
 
 
 def so3_log(R: Array) -> Array:

@@ -34,6 +34,7 @@ from navapp.geometry import (
     make_T,
     rotation_angle_rad,
     rvec_tvec_to_T,
+    so3_exp_batch,
     tag_corners_tag,
     transform_points,
 )
@@ -97,18 +98,7 @@ class Observations:
 
 def _exp_batch(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rotations (n, 3, 3) and translations (n, 3) of ``make_T(so3_exp(w), v)`` for d = [w, v]."""
-    w = d[:, :3]
-    theta2 = np.sum(w * w, axis=1)
-    theta = np.sqrt(theta2)
-    small = theta < 1e-6
-    th = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0 - theta2 / 6.0, np.sin(th) / th)
-    b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(th)) / (th * th))
-    K = np.zeros((len(d), 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
-    R = np.eye(3) + a[:, None, None] * K + b[:, None, None] * _bmm(K, K)
-    return R, d[:, 3:].copy()
+    return so3_exp_batch(d[:, :3]), d[:, 3:].copy()
 
 
 def _project_cam(cam: CameraModel, p_cam: np.ndarray) -> np.ndarray:
